@@ -1,0 +1,1 @@
+"""flightapp: language-targeted search-and-land for multirotors."""

@@ -1,0 +1,1 @@
+"""Mission logic: state machine, mission spec, metrics. Pure, no I/O."""

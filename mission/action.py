@@ -1,0 +1,43 @@
+"""The policy's action space: one body-frame waypoint per replanning step, and its command range."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """Command range of a waypoint <dx, dz, dyaw> and the replanning period it is flown over.
+
+    dx is forward along the heading at capture time (m), dz is down (m, positive descends),
+    dyaw is the heading change (rad, positive turns right, NED convention). A waypoint is
+    flown as a constant body velocity dx/period, dz/period and yaw rate dyaw/period.
+    """
+
+    period_s: float = 1.0
+    dx_min: float = -1.0
+    dx_max: float = 6.0
+    dz_min: float = -2.0
+    dz_max: float = 2.0
+    dyaw_max: float = math.radians(45.0)
+
+    def clip(self, dx: float, dz: float, dyaw: float) -> tuple[float, float, float]:
+        """Clip a waypoint to the command range (NaN is left for the envelope to reject)."""
+        return (
+            min(max(dx, self.dx_min), self.dx_max),
+            min(max(dz, self.dz_min), self.dz_max),
+            min(max(dyaw, -self.dyaw_max), self.dyaw_max),
+        )
+
+
+DEFAULT_ACTION_SPEC = ActionSpec()
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """Next body-frame waypoint relative to the pose at which the observation was captured."""
+
+    dx: float
+    dz: float
+    dyaw: float
