@@ -11,6 +11,7 @@ control and has unrealistic drag; this model has physically sized parameters.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
 import os
 import sys
@@ -189,6 +190,13 @@ class QuadDynamics:
         )
 
 
+def _libc_fflush() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
+
+
 @contextlib.contextmanager
 def _stdout_silenced() -> Iterator[None]:
     """JSBSim prints a banner and notes on the C-level stdout; keep the CLI's output clean."""
@@ -199,6 +207,7 @@ def _stdout_silenced() -> Iterator[None]:
         os.dup2(devnull, 1)
         yield
     finally:
+        _libc_fflush()  # JSBSim writes through C stdio: flush its buffer while it still goes to null
         os.dup2(saved, 1)
         os.close(saved)
         os.close(devnull)
