@@ -41,3 +41,24 @@ class Waypoint:
     dx: float
     dz: float
     dyaw: float
+
+
+def waypoint_endpoint(
+    position_ned: tuple[float, float, float] | list[float], yaw_rad: float, waypoint: Waypoint
+) -> tuple[tuple[float, float, float], float]:
+    """Where flying a waypoint ideally ends: a horizontal arc at constant body velocity and yaw rate.
+
+    Returns (NED position, heading). The arc's shape depends only on dx, dz and dyaw, so the runner
+    anchors it at the capture pose and steers toward this end point.
+    """
+    n, e, z = (float(c) for c in position_ned)
+    dx, dz, dyaw = waypoint.dx, waypoint.dz, waypoint.dyaw
+    if abs(dyaw) < 1e-9:
+        n += dx * math.cos(yaw_rad)
+        e += dx * math.sin(yaw_rad)
+    else:
+        r = dx / dyaw
+        n += r * (math.sin(yaw_rad + dyaw) - math.sin(yaw_rad))
+        e -= r * (math.cos(yaw_rad + dyaw) - math.cos(yaw_rad))
+    heading = (yaw_rad + dyaw + math.pi) % (2 * math.pi) - math.pi
+    return (n, e, z + dz), heading

@@ -125,6 +125,8 @@ class SimVehicle:
         self._estimate_pos = np.array(start_ned, dtype=float)
         self._estimate_vel = np.zeros(3)
         self._truth_cache: tuple[int, np.ndarray] | None = None
+        self.pose_snapshot: tuple[np.ndarray, np.ndarray, float] = (np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0)
+        self._publish_pose()
 
     # -- time -------------------------------------------------------------------------------
     @property
@@ -138,6 +140,12 @@ class SimVehicle:
                 self._outer_loop(self._outer_every * self.dt)
             self._inner_loop()
             self._step_count += 1
+        self._publish_pose()
+
+    def _publish_pose(self) -> None:
+        rb = self.dynamics.state()
+        # One tuple, replaced whole: another thread (the camera stub) reads it without a lock.
+        self.pose_snapshot = (self.true_position_ned().copy(), quat_from_euler(*rb.euler_rad), self.time_s)
 
     def run_for(self, seconds: float) -> None:
         self.step(max(1, round(seconds / self.dt)))

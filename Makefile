@@ -1,0 +1,23 @@
+# Set-up and the two jobs a new clone needs. `make mission` flies the default mission on the
+# embedded simulator; `make test` runs the test suite. Both create .venv on first use.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup mission test
+setup: $(VENV)/.installed
+
+# torch first, pinned to the CPU wheel lying on this disk: the project's own requirement is a
+# range (GPU servers need CUDA builds), and an unpinned resolve could pull a multi-GB CUDA build.
+$(VENV)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+mission: setup
+	$(BIN)/flightapp mission "land on the red truck"
+
+test: setup
+	$(BIN)/python -m pytest -q

@@ -1,0 +1,68 @@
+"""`flightapp` command line: one subcommand per job (mission, sim, bench, log)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from flightapp.errors import UserError
+
+
+def _cmd_sim(argv: list[str]) -> int:
+    from sim.sitl import cli_main
+
+    return cli_main(argv)
+
+
+def _cmd_mission(argv: list[str]) -> int:
+    from flightapp.mission_cli import main
+
+    return main(argv)
+
+
+def _cmd_bench(argv: list[str]) -> int:
+    from flightapp.bench import main
+
+    return main(argv)
+
+
+def _cmd_log(argv: list[str]) -> int:
+    from flightapp.log_cli import main
+
+    return main(argv)
+
+
+COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
+    "mission": (_cmd_mission, 'fly a mission: flightapp mission "land on the red truck"'),
+    "sim": (_cmd_sim, "run the SITL (JSBSim quad + PX4-compatible MAVLink endpoint)"),
+    "bench": (_cmd_bench, "benchmarks (camera, ...)"),
+    "log": (_cmd_log, "MCAP log tools (repair, info)"),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help"):
+        parser = argparse.ArgumentParser(prog="flightapp", description=__doc__)
+        sub = parser.add_subparsers(title="commands", metavar="COMMAND")
+        for name, (_, help_text) in COMMANDS.items():
+            sub.add_parser(name, help=help_text)
+        parser.print_help()
+        return 0 if args else 2
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"flightapp: error: unknown command {name!r} (choose from {', '.join(COMMANDS)})", file=sys.stderr)
+        return 2
+    try:
+        return COMMANDS[name][0](rest)
+    except UserError as e:
+        print(f"flightapp {name}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"flightapp {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

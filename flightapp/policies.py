@@ -1,0 +1,64 @@
+"""Policies by name, for the CLI and evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flightapp.errors import UserError
+from flightapp.policy import Observation, Policy, PolicyResult
+from mission.action import DEFAULT_ACTION_SPEC, Waypoint
+
+
+class RandomPolicy:
+    """Uniformly random waypoints in the command range, never stops: the floor of the table."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, instruction: str) -> None:
+        pass
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        s = DEFAULT_ACTION_SPEC
+        r = self._rng.uniform
+        return PolicyResult(Waypoint(r(s.dx_min, s.dx_max), r(s.dz_min, s.dz_max), r(-s.dyaw_max, s.dyaw_max)),
+                            float(r(0, 0.2)), False)
+
+
+class FixedPolicy:
+    """Always straight ahead at cruise speed: what flying blind along the heading achieves."""
+
+    name = "fixed"
+
+    def reset(self, instruction: str) -> None:
+        pass
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        return PolicyResult(Waypoint(4.0, 0.0, 0.0), 0.0, False)
+
+
+def policy_names() -> tuple[str, ...]:
+    return ("baseline", "oracle", "random", "fixed")
+
+
+def make_policy(name: str, scenario=None) -> Policy:  # type: ignore[no-untyped-def]
+    """Build a policy by name; `scenario` is needed only by the oracle (it reads ground truth)."""
+    if name == "baseline":
+        from flightapp.baseline_policy import ColourBaselinePolicy
+
+        return ColourBaselinePolicy()
+    if name == "oracle":
+        if scenario is None:
+            raise UserError("the oracle policy needs a simulated scenario (it reads the ground truth)")
+        from flightapp.oracle_policy import OraclePolicy
+
+        return OraclePolicy(scenario)
+    if name == "random":
+        return RandomPolicy()
+    if name == "fixed":
+        return FixedPolicy()
+    raise UserError(f"unknown policy {name!r} (choose from {', '.join(policy_names())})")
+
+
