@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -62,6 +63,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"flightapp {name}: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # a bug of ours: say so in one line; FLIGHTAPP_DEBUG=1 shows the traceback
+        if os.environ.get("FLIGHTAPP_DEBUG"):
+            raise
+        print(f"flightapp {name}: internal error: {type(e).__name__}: {e} (FLIGHTAPP_DEBUG=1 for details)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ import math
 import re
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 from types import TracebackType
@@ -227,6 +227,8 @@ class FlightLog:
     """
 
     def __init__(self, path: Path, stream: BinaryIO) -> None:
+        # The one log clock (epoch ns). A lockstep run swaps in sim time offset from its start epoch.
+        self.clock_ns: Callable[[], int] = time.time_ns
         """Use :meth:`open`; this wraps an already-opened, empty binary stream."""
         self._path = path
         self._file = stream
@@ -329,7 +331,7 @@ class FlightLog:
     # ----------------------------------------------------------------- messages
     def image(self, topic: str, jpeg_bytes: bytes, frame_id: str, t_ns: int | None = None) -> None:
         """Log a JPEG as foxglove.CompressedImage (Image panel)."""
-        t = time.time_ns() if t_ns is None else int(t_ns)
+        t = self.clock_ns() if t_ns is None else int(t_ns)
         msg = CompressedImage(timestamp=_stamp(t), frame_id=frame_id, data=bytes(jpeg_bytes), format="jpeg")
         self._write_proto(topic, msg, t)
 
@@ -343,7 +345,7 @@ class FlightLog:
         A pose with an unusable quaternion (zero, NaN) is skipped, not raised: logging must not
         crash the flight over an uninitialised estimator.
         """
-        t = time.time_ns() if t_ns is None else int(t_ns)
+        t = self.clock_ns() if t_ns is None else int(t_ns)
         try:
             (x, y, z), (qw, qx, qy, qz) = ned_to_enu(position_ned, quaternion_wxyz)
         except ValueError as e:
@@ -371,7 +373,7 @@ class FlightLog:
 
     def location(self, lat: float, lon: float, alt: float, t_ns: int | None = None) -> None:
         """Log a GPS fix (deg, deg, altitude m as given) as foxglove.LocationFix on ``/vehicle/gps``."""
-        t = time.time_ns() if t_ns is None else int(t_ns)
+        t = self.clock_ns() if t_ns is None else int(t_ns)
         msg = LocationFix(
             timestamp=_stamp(t),
             frame_id=BASE_FRAME,
@@ -384,7 +386,7 @@ class FlightLog:
 
     def event(self, text: str, level: str = "INFO", t_ns: int | None = None) -> None:
         """Log a human-readable line as foxglove.Log on ``/events`` (Log panel)."""
-        t = time.time_ns() if t_ns is None else int(t_ns)
+        t = self.clock_ns() if t_ns is None else int(t_ns)
         level_id = _LEVELS.get(level.upper(), Log.UNKNOWN)
         msg = Log(timestamp=_stamp(t), level=level_id, message=text, name="flightapp")
         self._write_proto(Topics.EVENTS, msg, t)
@@ -394,7 +396,7 @@ class FlightLog:
 
         numpy arrays/scalars become lists/numbers and NaN/inf become null so the JSON stays strict.
         """
-        t = time.time_ns() if t_ns is None else int(t_ns)
+        t = self.clock_ns() if t_ns is None else int(t_ns)
         data = _dumps(obj)  # encode outside the lock: it is the expensive part
         with self._locked() as writer:
             if writer is None:

@@ -130,6 +130,8 @@ class MissionRunner:
     # -- main loop ---------------------------------------------------------------------------
     async def run(self) -> MissionResult:
         await self.vehicle.connect(self.config.connect_timeout_s)
+        if self.log is not None:
+            self.log.clock_ns = self._t_ns  # everything logged from here on shares the runner's clock
         self.policy.reset(self.spec.instruction)
         self._log_json("/mission/spec", self.spec.to_dict())
         start = self.clock.now()
@@ -146,6 +148,8 @@ class MissionRunner:
             decision = self._decide(tel, result)
             self._step += 1
             if self._finished(decision):
+                if decision.command == Command.STOP_COMMANDING:
+                    await self._stop_commanding()
                 break
             await self._execute(decision, obs, period)
             if self.clock.now() - start > self.spec.timeouts.max_duration_s + self.config.settle_timeout_s:

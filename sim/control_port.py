@@ -28,6 +28,13 @@ MAX_LINE_BYTES = 64 * 1024
 MAX_CLIENTS = 16
 
 
+def vehicle_to_dict(vehicle: Any) -> dict[str, Any]:
+    """The `state` reply: VehicleState plus what only the sim knows (last offboard setpoint time)."""
+    d = state_to_dict(vehicle.state())
+    d["last_offboard_setpoint_s"] = vehicle.last_offboard_setpoint_s
+    return d
+
+
 def state_to_dict(s: VehicleState) -> dict[str, Any]:
     """VehicleState as plain JSON types."""
     return {
@@ -181,7 +188,7 @@ class ControlPort:
         if cmd == "ping":
             return {"ok": True, "pong": True, "time_s": float(self.vehicle.time_s)}
         if cmd == "state":
-            return {"ok": True, **state_to_dict(self.vehicle.state())}
+            return {"ok": True, **vehicle_to_dict(self.vehicle)}
         if cmd == "pilot_mode":
             name = req.get("mode")
             if not isinstance(name, str) or name.upper() not in FlightMode.__members__:

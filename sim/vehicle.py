@@ -305,6 +305,11 @@ class SimVehicle:
             motors=self._motors.copy(),
         )
 
+    @property
+    def last_offboard_setpoint_s(self) -> float | None:
+        """Sim time of the last offboard setpoint received (tests check the app stopped sending)."""
+        return None if self._offboard is None else self._offboard.time_s
+
     def estimated_position_ned(self) -> np.ndarray:
         """What the vehicle believes (noise and injected GPS faults included)."""
         return self._estimate_pos.copy()

@@ -1,0 +1,35 @@
+"""`flightapp bench camera|policy [--json FILE]`: speed goals, measured side by side in one run."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from flightapp.errors import UserError
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="flightapp bench", description=__doc__)
+    p.add_argument("what", choices=["camera", "policy"], help="which benchmark")
+    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    p.add_argument("--frames", type=int, default=400, help="camera: frames per view")
+    p.add_argument("--steps", type=int, default=20, help="policy: timed steps per configuration")
+    args = p.parse_args(argv)
+    if args.what == "camera":
+        from sim.camera_bench import bench_camera
+
+        res = bench_camera(n_frames=args.frames)
+        print(f"camera stub, 224x224, one core: front {res['front_fps']:.0f} fps, down {res['down_fps']:.0f} fps, "
+              f"both {res['both_fps']:.0f} pairs/s (goal >= 200 fps per camera: "
+              f"{'met' if min(res['front_fps'], res['down_fps']) >= 200 else 'NOT met'})")
+    else:
+        try:
+            from flightapp.freqnav.bench import bench_policy, format_report
+        except ImportError as e:
+            raise UserError(f"policy benchmark unavailable: {e}") from None
+        res = bench_policy(steps=args.steps)
+        print(format_report(res))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2, default=float))
+    return 0
