@@ -34,8 +34,15 @@ def _cmd_log(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_eval(argv: list[str]) -> int:
+    from flightapp.evaluate import main
+
+    return main(argv)
+
+
 COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "mission": (_cmd_mission, 'fly a mission: flightapp mission "land on the red truck"'),
+    "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
     "sim": (_cmd_sim, "run the SITL (JSBSim quad + PX4-compatible MAVLink endpoint)"),
     "bench": (_cmd_bench, "benchmarks (camera, ...)"),
     "log": (_cmd_log, "MCAP log tools (repair, info)"),

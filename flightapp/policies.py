@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from flightapp.errors import UserError
@@ -39,12 +41,27 @@ class FixedPolicy:
         return PolicyResult(Waypoint(4.0, 0.0, 0.0), 0.0, False)
 
 
+CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+SHIPPED_CHECKPOINTS = {"freqnav": CHECKPOINT_DIR / "freqnav-tiny", "freqnav-unrouted": CHECKPOINT_DIR / "freqnav-tiny-unrouted"}
+
+
 def policy_names() -> tuple[str, ...]:
-    return ("baseline", "oracle", "random", "fixed")
+    return ("freqnav", "freqnav-unrouted", "baseline", "oracle", "random", "fixed")
 
 
-def make_policy(name: str, scenario=None) -> Policy:  # type: ignore[no-untyped-def]
-    """Build a policy by name; `scenario` is needed only by the oracle (it reads ground truth)."""
+def make_policy(name: str, scenario=None, checkpoint: str | Path | None = None) -> Policy:  # type: ignore[no-untyped-def]
+    """Build a policy by name; `scenario` is needed only by the oracle (it reads ground truth).
+
+    freqnav / freqnav-unrouted load the checkpoint shipped in the package unless `checkpoint` is given."""
+    if name in SHIPPED_CHECKPOINTS:
+        from flightapp.freqnav.checkpoint import CheckpointError
+        from flightapp.freqnav.policy import load_policy
+
+        path = Path(checkpoint) if checkpoint is not None else SHIPPED_CHECKPOINTS[name]
+        try:
+            return load_policy(path, name=name)
+        except CheckpointError as e:
+            raise UserError(str(e)) from None
     if name == "baseline":
         from flightapp.baseline_policy import ColourBaselinePolicy
 

@@ -76,6 +76,9 @@ class RunnerConfig:
     setpoint_hz: float = 10.0
     connect_timeout_s: float = 30.0
     settle_timeout_s: float = 240.0  # after the horizon: time allowed for an RTL or landing to finish
+    # Evaluation ends an episode when it is decided as a failure instead of flying the abort (RTL):
+    # TravelUAV scores where the agent was when its episode ended, not where it was flown afterwards.
+    fly_abort: bool = True
 
 
 @dataclass
@@ -84,6 +87,7 @@ class MissionResult:
     landed: bool
     final_position_ned: np.ndarray
     trajectory: list[np.ndarray] = field(default_factory=list)
+    nav_trajectory: list[np.ndarray] = field(default_factory=list)  # SEARCH/REACH/HOLD: the policy's flight
     path_length_m: float = 0.0
     duration_s: float = 0.0
     steps: int = 0
@@ -122,6 +126,7 @@ class MissionRunner:
         self._last_answer_s = 0.0
         self._takeoff_s: float | None = None
         self._trajectory: list[np.ndarray] = []
+        self._nav_trajectory: list[np.ndarray] = []
         self._deadline_misses = 0
         self._pending: asyncio.Future | None = None
         self._last_result: PolicyResult | None = None
@@ -161,6 +166,8 @@ class MissionRunner:
 
     def _finished(self, decision: Decision) -> bool:
         if decision.command == Command.DONE:
+            return True
+        if self.sm.phase == Phase.ABORT and not self.config.fly_abort:
             return True
         return self.sm.phase == Phase.TAKEOVER and decision.command == Command.STOP_COMMANDING
 
@@ -422,6 +429,8 @@ class MissionRunner:
         if not np.all(np.isfinite(tel.position_ned)):
             return
         self._trajectory.append(tel.position_ned.copy())
+        if self.sm.phase in (Phase.SEARCH, Phase.REACH, Phase.HOLD):
+            self._nav_trajectory.append(tel.position_ned.copy())
         if self.log is not None:
             t_ns = self._t_ns()
             self.log.pose(tel.position_ned, tel.quaternion, t_ns)
@@ -472,6 +481,7 @@ class MissionRunner:
             landed=not tel.in_air and not tel.armed,
             final_position_ned=tel.position_ned.copy(),
             trajectory=traj[:: max(1, len(traj) // 2000)],
+            nav_trajectory=self._nav_trajectory[:: max(1, len(self._nav_trajectory) // 2000)],
             path_length_m=length,
             duration_s=self.clock.now() - start,
             steps=self._step,

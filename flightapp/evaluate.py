@@ -1,0 +1,201 @@
+"""`flightapp eval`: the paper's table (NE, SR, OSR, SPL for Full / Easy / Hard) in closed loop.
+
+Each episode is the same mission code the app flies (runner, state machine, envelope) on the
+in-process vehicle in lockstep, so it runs faster than real time and is deterministic for a seed.
+Episodes run in parallel worker processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from flightapp.errors import UserError
+
+DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav", "oracle")
+SPLIT_SEED_BASE = {"seen": 10_000, "unseen-object": 20_000, "unseen-map": 30_000}
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    policy: str
+    split: str
+    index: int
+    max_steps: int
+    checkpoint: str | None
+
+
+def episode_scenario(split: str, index: int):  # type: ignore[no-untyped-def]
+    """The index-th evaluation scenario of a split (disjoint from data collection's seeds)."""
+    from sim.scenario import random_scenario
+
+    return random_scenario(SPLIT_SEED_BASE[split] + index, split)
+
+
+_POLICY_CACHE: dict[str, Any] = {}
+
+
+def _policy(name: str, scenario, checkpoint: str | None):  # type: ignore[no-untyped-def]
+    from flightapp.policies import make_policy
+
+    if name == "oracle":
+        return make_policy(name, scenario)
+    key = f"{name}:{checkpoint}"
+    if key not in _POLICY_CACHE:
+        _POLICY_CACHE[key] = make_policy(name, scenario) if checkpoint is None else make_policy(name, scenario,
+                                                                                              checkpoint=checkpoint)
+    return _POLICY_CACHE[key]
+
+
+def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
+    """Fly one episode in lockstep and return its metrics inputs (plain types, for pickling)."""
+    from flightapp.cameras import SimCameraSource
+    from flightapp.inprocess_vehicle import InProcessVehicle
+    from flightapp.runner import MissionRunner, RunnerConfig
+    from mission.spec import MissionSpec, RoughTarget, Timeouts
+    from sim.expert import expert_path, gt_path_length
+    from sim.state import GeoPoint
+    from sim.vehicle import SimVehicle
+
+    scenario = episode_scenario(ep.split, ep.index)
+    world = scenario.world()
+    home = GeoPoint(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
+    sim = SimVehicle(home=home, seed=ep.index, start_ned=(scenario.start.north_m, scenario.start.east_m, 0.0),
+                     start_yaw_rad=scenario.start.yaw_rad)
+    rough = None
+    if scenario.rough_target is not None:
+        rt = scenario.rough_target
+        rough = RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
+    spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps))
+    policy = _policy(ep.policy, scenario, ep.checkpoint)
+    runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,
+                           spec, log=None, config=RunnerConfig(fly_abort=False))
+    t0 = time.perf_counter()
+    result = asyncio.run(runner.run())
+    target = world.target
+    assert target is not None  # evaluation scenarios always have a target
+    tgt = (target.north, target.east, 0.0)
+    stopped = bool(result.policy_stopped and result.landed)
+    # The policy's own flight (takeoff and landing legs are the same for every policy and excluded, as
+    # the GT path starts at cruise altitude over the start); a stop is scored where it touched down.
+    nav = [tuple(float(x) for x in p) for p in result.nav_trajectory] or [tuple(float(x) for x in
+                                                                              result.final_position_ned)]
+    final = tuple(float(x) for x in result.final_position_ned) if stopped else nav[-1]
+    gt = expert_path(scenario)
+    landing_error = math.hypot(final[0] - tgt[0], final[1] - tgt[1]) if result.landed else None
+    return {
+        "policy": ep.policy, "split": ep.split, "index": ep.index,
+        "stopped": stopped,
+        "final_position": final,
+        "trajectory": nav,
+        "target_position": tgt,
+        "gt_path_length_m": gt_path_length(scenario),
+        "gt_end_position": tuple(float(x) for x in gt[-1]),
+        "landing_error_m": landing_error,
+        "reason": result.reason, "steps": result.steps, "wall_s": time.perf_counter() - t0,
+    }
+
+
+def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_steps: int,
+             checkpoint: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run every policy on the same `episodes` scenarios; return the table rows and per-episode results."""
+    from mission.metrics import EpisodeResult, aggregate
+
+    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint)
+            for i in range(episodes) for p in policies]
+    done: list[dict[str, Any]] = []
+    bar = _progress(len(jobs), progress)
+    if workers <= 1:
+        for job in jobs:
+            done.append(run_episode(job))
+            bar.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = [pool.submit(run_episode, job) for job in jobs]
+            for fut in as_completed(futures):
+                done.append(fut.result())
+                bar.update(1)
+    bar.close()
+    rows: dict[str, Any] = {}
+    for p in policies:
+        eps = [d for d in done if d["policy"] == p]
+        results = [EpisodeResult(d["stopped"], d["final_position"], d["trajectory"], d["target_position"],
+                                 d["gt_path_length_m"], d["gt_end_position"], d["landing_error_m"]) for d in eps]
+        rows[p] = aggregate(results)
+    return {"split": split, "episodes": episodes, "rows": rows,
+            "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
+                                      key=lambda d: (d["policy"], d["index"]))}
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool):  # type: ignore[no-untyped-def]
+    if not enabled:
+        return _NoBar()
+    try:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr)
+    except ImportError:
+        return _NoBar()
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """The paper's table: one line per policy, NE / SR / OSR / SPL for Full, Easy and Hard."""
+    head = f"split {report['split']}, {report['episodes']} episodes"
+    cols = "policy            | " + " | ".join(f"{g:^27}" for g in ("Full", "Easy", "Hard")) + " | land err"
+    sub = "                  | " + " | ".join("  NE    SR    OSR   SPL   n" for _ in range(3)) + " |    m"
+    lines = [head, cols, sub, "-" * len(cols)]
+    for name, row in report["rows"].items():
+        cells = []
+        for g in ("full", "easy", "hard"):
+            r = row[g]
+            if not r["n"]:
+                cells.append(f"{'-':>27}")
+            else:
+                cells.append(f"{r['ne']:5.1f} {r['sr']:5.1f} {r['osr']:5.1f} {r['spl']:5.1f} {r['n']:3d}")
+        le = row["full"].get("landing_error")
+        lines.append(f"{name:17s} | " + " | ".join(cells) + f" | {le:6.1f}" if le is not None else
+                     f"{name:17s} | " + " | ".join(cells) + " |      -")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    from sim.scenario import SPLITS
+
+    p = argparse.ArgumentParser(prog="flightapp eval", description=__doc__)
+    p.add_argument("--split", default="seen", choices=list(SPLITS))
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--policy", action="append", help=f"repeatable; default: {' '.join(DEFAULT_POLICIES)}")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-steps", type=int, default=200, help="horizon per episode (TravelUAV: 200)")
+    p.add_argument("--checkpoint", help="FreqNav checkpoint directory (default: the shipped one)")
+    p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.workers < 1:
+        raise UserError("--episodes and --workers must be >= 1")
+    policies = args.policy or list(DEFAULT_POLICIES)
+    from flightapp.policies import policy_names
+
+    for name in policies:
+        if name not in policy_names():
+            raise UserError(f"unknown policy {name!r} (choose from {', '.join(policy_names())})")
+    report = evaluate(policies, args.split, args.episodes, args.workers, args.max_steps, args.checkpoint)
+    print(format_table(report))
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0
