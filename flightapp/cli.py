@@ -40,8 +40,15 @@ def _cmd_eval(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_collect(argv: list[str]) -> int:
+    from flightapp.collect import main
+
+    return main(argv)
+
+
 COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "mission": (_cmd_mission, 'fly a mission: flightapp mission "land on the red truck"'),
+    "collect": (_cmd_collect, "expert demonstrations (noise injection, DAgger) for training"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
     "sim": (_cmd_sim, "run the SITL (JSBSim quad + PX4-compatible MAVLink endpoint)"),
     "bench": (_cmd_bench, "benchmarks (camera, ...)"),

@@ -60,7 +60,8 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.cameras import SimCameraSource
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
-    from mission.spec import MissionSpec, RoughTarget, Timeouts
+    from flightapp.collect import rough_target_for
+    from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.state import GeoPoint
     from sim.vehicle import SimVehicle
@@ -70,10 +71,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     home = GeoPoint(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
     sim = SimVehicle(home=home, seed=ep.index, start_ned=(scenario.start.north_m, scenario.start.east_m, 0.0),
                      start_yaw_rad=scenario.start.yaw_rad)
-    rough = None
-    if scenario.rough_target is not None:
-        rt = scenario.rough_target
-        rough = RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
+    rough = rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index)
     spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps))
     policy = _policy(ep.policy, scenario, ep.checkpoint)
     runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,

@@ -1,0 +1,272 @@
+"""`flightapp collect`: demonstrations from the oracle expert, with noise injection and DAgger-style
+on-policy corrections, written as documented shards for `flightapp train`.
+
+Episodes are kinematic rollouts in the policy's own action space (mission/action.py): each step the
+two cameras are rendered at the current pose (with a little roll/pitch jitter, as a real vehicle
+tilts while it flies), the expert labels the state (waypoint, stop), and the executed action is the
+expert's, a noise-perturbed one, or the learner's (DAgger) — so the data covers the states a
+policy drifts into, each labelled with the expert's correction.
+
+On-disk format (one directory): `meta.json` (format version, split, counts, the collection command)
+and shards `shard-NNNNN.npz` (numpy, no pickle) with, for N samples:
+  front_jpeg, down_jpeg   uint8 concatenated JPEG bytes; *_offsets int64 (N+1) byte offsets
+  instruction             <U160 (N,)        the target description
+  state                   float32 (N, 6)    Observation.state_vector()
+  history                 float32 (N, 7)    freqnav.inputs.history_vector(prior, previous action)
+  action                  float32 (N, 3)    expert waypoint <dx m, dz m, dyaw rad>
+  stop                    float32 (N,)      1 where the expert stops
+  heatmap                 float32 (N, 16, 8) target of the ground point under the expert's position
+                                             h_g = 3 steps ahead, projected onto the stacked views
+  target_visible          float32 (N,)      target pixels visible in either view
+  episode, step           int32 (N,)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flightapp.errors import UserError
+
+FORMAT_VERSION = 1
+COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000}  # eval uses 10_000+
+GROUNDING_HORIZON = 3
+SHARD_SIZE = 2000
+
+
+@dataclass(frozen=True)
+class CollectJob:
+    split: str
+    index: int
+    noise: float  # probability of a perturbed executed action
+    beta: float  # DAgger: probability the expert's (noisy) action is executed rather than the learner's
+    checkpoint: str | None
+    max_steps: int
+
+
+def rough_target_for(scenario, seed: int):  # type: ignore[no-untyped-def]
+    """The direction prior every benchmark episode gets (TravelUAV gives one each step): the scenario's
+    rough target if it has one, else a 40 m radius area whose centre is off the target by ~15 m."""
+    from mission.spec import RoughTarget
+
+    if scenario.rough_target is not None:
+        rt = scenario.rough_target
+        return RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
+    world = scenario.world()
+    if world.target is None:
+        return None
+    rng = np.random.default_rng(seed + 99_991)
+    off = rng.normal(0.0, 15.0, 2)
+    return RoughTarget(north_m=world.target.north + float(off[0]), east_m=world.target.east + float(off[1]),
+                       radius_m=40.0)
+
+
+_LEARNER: dict[str, Any] = {}
+
+
+def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
+    """One kinematic episode -> arrays of its samples (see the module docstring)."""
+    from flightapp.freqnav.grounding import heatmap_target
+    from flightapp.freqnav.inputs import ActionNormalizer, history_vector
+    from flightapp.freqnav.config import tiny
+    from flightapp.mcap_log import encode_jpeg
+    from flightapp.policy import Observation
+    from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
+    from mission.spec import direction_prior
+    from sim.camera import CameraRig, euler_to_quat
+    from sim.expert import Expert
+    from sim.scenario import random_scenario
+
+    import torch
+
+    spec = DEFAULT_ACTION_SPEC
+    rng = np.random.default_rng([COLLECT_SEED_BASE[job.split], job.index])
+    scenario = random_scenario(COLLECT_SEED_BASE[job.split] + job.index, job.split)
+    world = scenario.world()
+    rig = CameraRig(world)
+    expert = Expert.for_world(world)
+    rough = rough_target_for(scenario, COLLECT_SEED_BASE[job.split] + job.index)
+    norm = ActionNormalizer(tiny())
+    learner = _learner(job.checkpoint) if job.checkpoint and job.beta < 1.0 else None
+
+    pos = np.array([scenario.start.north_m, scenario.start.east_m, -float(rng.uniform(10.0, 25.0))])
+    yaw = scenario.start.yaw_rad
+    prev = np.zeros(3, dtype=np.float32)
+    vel = np.zeros(3)
+    out: dict[str, list[Any]] = {k: [] for k in ("front", "down", "instruction", "state", "history", "action",
+                                                 "stop", "heatmap", "target_visible", "step")}
+    for t in range(job.max_steps):
+        label = expert.step(pos, yaw)
+        speed = float(np.linalg.norm(vel[:2]))
+        q = euler_to_quat(float(rng.normal(0, math.radians(2.5))),
+                          float(rng.normal(-math.radians(1.5) * speed, math.radians(2.5))), yaw)
+        front, down = rig.render(pos, q)
+        prior = direction_prior(float(pos[0]), float(pos[1]), yaw, rough)
+        obs = Observation(t, float(t), front, down, scenario.instruction, prior, pos.copy(), vel.copy(), yaw,
+                          float(-pos[2]))
+        # Where the expert will be h_g steps ahead, on the ground below it: the grounding target.
+        fpos, fyaw = pos.copy(), yaw
+        for _ in range(GROUNDING_HORIZON):
+            s = expert.step(fpos, fyaw)
+            if s.stop:
+                break
+            end, fyaw = waypoint_endpoint(tuple(fpos), fyaw, s.waypoint)
+            fpos = np.array(end)
+        ground = np.array([fpos[0], fpos[1], 0.0])
+        uv_f = rig.project(ground, pos, q, "front")
+        uv_d = rig.project(ground, pos, q, "down")
+        visible = sum(rig.target_visible_pixels(pos, q)) > 0 if world.target is not None else False
+        wp = label.waypoint
+        out["front"].append(encode_jpeg(front, 90))
+        out["down"].append(encode_jpeg(down, 90))
+        out["instruction"].append(scenario.instruction)
+        out["state"].append(obs.state_vector())
+        out["history"].append(history_vector(prior, prev))
+        out["action"].append(np.array([wp.dx, wp.dz, wp.dyaw], dtype=np.float32))
+        out["stop"].append(1.0 if label.stop else 0.0)
+        out["heatmap"].append(heatmap_target(uv_f, uv_d))
+        out["target_visible"].append(1.0 if visible else 0.0)
+        out["step"].append(t)
+        if label.stop:
+            break
+        # The executed action: the learner's (DAgger), a perturbed expert's, or the expert's.
+        if learner is not None and rng.uniform() > job.beta:
+            executed = learner.predict(obs).waypoint
+        elif rng.uniform() < job.noise:
+            executed = Waypoint(*spec.clip(wp.dx + float(rng.normal(0, 1.5)), wp.dz + float(rng.normal(0, 0.6)),
+                                           wp.dyaw + float(rng.normal(0, 0.35))))
+        else:
+            executed = wp
+        prev = norm.normalize(torch.tensor([executed.dx, executed.dz, executed.dyaw])).numpy().astype(np.float32)
+        end, new_yaw = waypoint_endpoint(tuple(pos), yaw, executed)
+        new_pos = np.array(end)
+        new_pos[2] = min(new_pos[2], -3.0)  # never into the ground
+        vel = (new_pos - pos) / spec.period_s
+        pos, yaw = new_pos, new_yaw
+    n = len(out["step"])
+    return {
+        "front": out["front"], "down": out["down"],
+        "instruction": np.array(out["instruction"], dtype="<U160"),
+        "state": np.stack(out["state"]).astype(np.float32),
+        "history": np.stack(out["history"]).astype(np.float32),
+        "action": np.stack(out["action"]).astype(np.float32),
+        "stop": np.array(out["stop"], dtype=np.float32),
+        "heatmap": np.stack(out["heatmap"]).astype(np.float32),
+        "target_visible": np.array(out["target_visible"], dtype=np.float32),
+        "episode": np.full(n, job.index, dtype=np.int32),
+        "step": np.array(out["step"], dtype=np.int32),
+    }
+
+
+def _learner(checkpoint: str):  # type: ignore[no-untyped-def]
+    if checkpoint not in _LEARNER:
+        from flightapp.freqnav.policy import load_policy
+
+        _LEARNER[checkpoint] = load_policy(Path(checkpoint))
+    return _LEARNER[checkpoint]
+
+
+def _pack_jpegs(jpegs: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.zeros(len(jpegs) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(j) for j in jpegs])
+    return np.frombuffer(b"".join(jpegs), dtype=np.uint8), offsets
+
+
+def write_shard(path: Path, episodes: list[dict[str, Any]]) -> int:
+    """Concatenate episodes into one shard file; returns the sample count."""
+    front, down = sum((e["front"] for e in episodes), []), sum((e["down"] for e in episodes), [])
+    fj, fo = _pack_jpegs(front)
+    dj, do = _pack_jpegs(down)
+    arrays = {k: np.concatenate([e[k] for e in episodes]) for k in episodes[0] if k not in ("front", "down")}
+    np.savez(path, front_jpeg=fj, front_offsets=fo, down_jpeg=dj, down_offsets=do, **arrays)
+    return len(front)
+
+
+def collect(out_dir: Path, split: str, episodes: int, workers: int, noise: float, beta: float,
+            checkpoint: str | None, max_steps: int, start_index: int = 0) -> dict[str, Any]:
+    """Collect `episodes` episodes into out_dir (appending shards after any already there)."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create {out_dir}: {e.strerror}") from None
+    jobs = [CollectJob(split, start_index + i, noise, beta, checkpoint, max_steps) for i in range(episodes)]
+    existing = sorted(out_dir.glob("shard-*.npz"))
+    shard_no = len(existing)
+    pending: list[dict[str, Any]] = []
+    n_samples = 0
+    t0 = time.perf_counter()
+    bar = _bar(len(jobs))
+
+    def flush() -> None:
+        nonlocal shard_no, n_samples, pending
+        if pending:
+            n_samples += write_shard(out_dir / f"shard-{shard_no:05d}.npz", pending)
+            shard_no += 1
+            pending = []
+
+    results = _run(jobs, workers, bar)
+    for ep in results:
+        pending.append(ep)
+        if sum(len(e["step"]) for e in pending) >= SHARD_SIZE:
+            flush()
+    flush()
+    bar.close()
+    meta_path = out_dir / "meta.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {"format_version": FORMAT_VERSION,
+                                                                          "runs": []}
+    meta["runs"].append({"split": split, "episodes": episodes, "start_index": start_index, "noise": noise,
+                         "beta": beta, "checkpoint": checkpoint, "samples": n_samples,
+                         "seconds": round(time.perf_counter() - t0, 1), "command": " ".join(sys.argv)})
+    meta["samples"] = sum(r["samples"] for r in meta["runs"])
+    meta_path.write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+def _run(jobs: list[CollectJob], workers: int, bar):  # type: ignore[no-untyped-def]
+    if workers <= 1:
+        for job in jobs:
+            yield collect_episode(job)
+            bar.update(1)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(collect_episode, job) for job in jobs]
+        for fut in as_completed(futures):
+            yield fut.result()
+            bar.update(1)
+
+
+def _bar(total: int):  # type: ignore[no-untyped-def]
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="collect", unit="ep", file=sys.stderr)
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="flightapp collect", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="data/seen", help="dataset directory (shards are appended)")
+    p.add_argument("--split", default="seen", choices=list(COLLECT_SEED_BASE))
+    p.add_argument("--episodes", type=int, default=400)
+    p.add_argument("--start-index", type=int, default=0, help="first episode index (to extend a dataset)")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--noise", type=float, default=0.3, help="probability of a perturbed executed action")
+    p.add_argument("--dagger", metavar="CHECKPOINT", help="execute this learner's actions (DAgger)")
+    p.add_argument("--beta", type=float, default=0.5, help="DAgger: probability of executing the expert")
+    p.add_argument("--max-steps", type=int, default=150)
+    args = p.parse_args(argv)
+    if args.episodes < 1 or not 0 <= args.noise <= 1 or not 0 <= args.beta <= 1:
+        raise UserError("--episodes >= 1, --noise and --beta in [0, 1]")
+    meta = collect(Path(args.out), args.split, args.episodes, args.workers, args.noise,
+                   args.beta if args.dagger else 1.0, args.dagger, args.max_steps, args.start_index)
+    print(f"{args.out}: {meta['samples']} samples in all ({meta['runs'][-1]['samples']} new, "
+          f"{meta['runs'][-1]['seconds']} s)")
+    return 0
