@@ -46,10 +46,38 @@ def _cmd_collect(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_train(argv: list[str]) -> int:
+    from flightapp.train import main
+
+    return main(argv)
+
+
+def _cmd_review(argv: list[str]) -> int:
+    from flightapp.review import main
+
+    return main(argv)
+
+
+def _cmd_replay(argv: list[str]) -> int:
+    from flightapp.replay import main
+
+    return main(argv)
+
+
+def _cmd_monitor(argv: list[str]) -> int:
+    from flightapp.tui import monitor_main
+
+    return monitor_main(argv)
+
+
 COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "mission": (_cmd_mission, 'fly a mission: flightapp mission "land on the red truck"'),
     "collect": (_cmd_collect, "expert demonstrations (noise injection, DAgger) for training"),
+    "train": (_cmd_train, "train FreqNav (stage 1 perception, stage 2 DiT + stop), resumable, torchrun-able"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
+    "monitor": (_cmd_monitor, "terminal dashboard attached to a running mission (--monitor-port)"),
+    "review": (_cmd_review, "post-flight summary and PX4-Flight-Review-style plot of an MCAP log"),
+    "replay": (_cmd_replay, "re-run a policy on a log's observations and report where it differs"),
     "sim": (_cmd_sim, "run the SITL (JSBSim quad + PX4-compatible MAVLink endpoint)"),
     "bench": (_cmd_bench, "benchmarks (camera, ...)"),
     "log": (_cmd_log, "MCAP log tools (repair, info)"),

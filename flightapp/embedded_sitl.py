@@ -7,6 +7,7 @@ control port for the camera stub's true pose.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import re
 import signal
@@ -42,7 +43,7 @@ class EmbeddedSitl:
                "--bind-port", "0", "--qgc-port", "0", "--control-port", "0", "--speed", f"{self.speed:g}",
                "--seed", str(self.seed)]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                      env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=_die_with_parent)
         line = _readline_with_timeout(self._proc, timeout_s)
         match = re.search(r"udpin://[0-9.]+:(\d+).*?tcp 127\.0\.0\.1:(\d+)", line or "")
         if match is None:
@@ -72,6 +73,14 @@ class EmbeddedSitl:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def _die_with_parent() -> None:
+    """In the child: ask Linux to SIGTERM it when the app dies, even by SIGKILL (no orphaned SITL)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
 
 
 def _readline_with_timeout(proc: subprocess.Popen[str], timeout_s: float) -> str | None:

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control port of an external `flightapp sim` (camera pose), default 14600")
     p.add_argument("--connect-timeout", type=float, default=20.0, help="seconds to reach the vehicle")
     p.add_argument("--max-steps", type=int, help="override the horizon T_max in steps")
+    p.add_argument("--tui", action="store_true", help="watch the flight in a terminal dashboard")
+    p.add_argument("--monitor-port", type=int, metavar="PORT",
+                   help="serve the live state on 127.0.0.1:PORT for `flightapp monitor --port PORT`")
     return p
 
 
@@ -191,11 +194,27 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
             vehicle = MavsdkVehicle(url)
         runner = MissionRunner(vehicle, camera, policy, spec, log, operator,
                                RunnerConfig(connect_timeout_s=args.connect_timeout))
+        server = None
         try:
-            result = await runner.run()
+            if args.monitor_port is not None:
+                from flightapp.monitor_link import MonitorServer
+
+                server = MonitorServer(runner, operator, port=args.monitor_port)
+                port = await server.start()
+                print(f"monitor: flightapp monitor --port {port}", file=sys.stderr)
+            if args.tui:
+                from flightapp.tui import fly_with_monitor
+
+                result = await fly_with_monitor(runner, operator)
+            else:
+                result = await runner.run()
         except VehicleError as e:
             raise UserError(str(e)) from None
+        except OSError as e:
+            raise UserError(f"cannot serve the monitor on port {args.monitor_port}: {e.strerror}") from None
         finally:
+            if server is not None:
+                await server.close()
             await vehicle.close()
             camera.close()
         return result, target, str(log.path)

@@ -1,0 +1,239 @@
+"""`flightapp train`: FreqNav's two training stages on `flightapp collect` shards.
+
+Stage 1 trains perception (backbone or its LoRA, the router, the grounding queries and heads);
+stage 2 freezes those features and trains the DiT flow-matching head and the stop head. AdamW,
+lr 1e-4, weight decay 0.01 by default, as in the preprint. Checkpoints are safetensors plus the
+config (flightapp/freqnav/checkpoint.py); the optimiser state and the data order position go into
+`train_state.safetensors` + `train_state.json` beside it, so `--resume` continues exactly where a run
+stopped. Deterministic for a seed on one process. Distributed with torchrun (DDP; gloo on CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flightapp.errors import UserError
+
+
+class ShardDataset:
+    """All shards of a dataset directory in memory (JPEG bytes + arrays); decodes images per batch."""
+
+    def __init__(self, directory: Path) -> None:
+        shards = sorted(Path(directory).glob("shard-*.npz"))
+        if not shards:
+            raise UserError(f"no shard-*.npz in {directory} (run flightapp collect first)")
+        self._front: list[bytes] = []
+        self._down: list[bytes] = []
+        arrays: dict[str, list[np.ndarray]] = {}
+        for path in shards:
+            with np.load(path, allow_pickle=False) as z:
+                for view, store in (("front", self._front), ("down", self._down)):
+                    data, off = z[f"{view}_jpeg"], z[f"{view}_offsets"]
+                    store.extend(data[off[i]:off[i + 1]].tobytes() for i in range(len(off) - 1))
+                for key in ("instruction", "state", "history", "action", "stop", "heatmap", "target_visible"):
+                    arrays.setdefault(key, []).append(z[key])
+        self.arrays = {k: np.concatenate(v) for k, v in arrays.items()}
+        self.size = len(self._front)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def batch(self, idx: np.ndarray) -> dict[str, Any]:
+        import cv2
+
+        def decode(buf: bytes) -> np.ndarray:
+            bgr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+            return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+        out: dict[str, Any] = {
+            "front": np.stack([decode(self._front[i]) for i in idx]),
+            "down": np.stack([decode(self._down[i]) for i in idx]),
+            "instruction": [str(s) for s in self.arrays["instruction"][idx]],
+        }
+        for key in ("state", "history", "action", "stop", "heatmap", "target_visible"):
+            out[key] = self.arrays[key][idx]
+        return out
+
+
+@dataclass
+class TrainArgs:
+    data: Path
+    out: Path
+    preset: str = "tiny"
+    routed: bool = True
+    stage1_steps: int = 2000
+    stage2_steps: int = 2000
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    seed: int = 0
+    save_every: int = 500
+    resume: bool = False
+    threads: int = 0
+
+
+def _dist():  # type: ignore[no-untyped-def]
+    """(rank, world_size, is_distributed) from torchrun's environment."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world, world > 1
+
+
+def train(args: TrainArgs) -> Path:
+    """Run both stages (resuming if asked); returns the final checkpoint directory."""
+    import torch
+    import torch.distributed as dist
+
+    from flightapp.freqnav.checkpoint import load_checkpoint, save_checkpoint
+    from flightapp.freqnav.config import PRESETS
+    from flightapp.freqnav.model import FreqNavModel
+
+    rank, world, distributed = _dist()
+    if distributed:
+        dist.init_process_group("gloo" if not torch.cuda.is_available() else "nccl")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    data = ShardDataset(args.data)
+    out = args.out
+    state_path = out / "train_state.json"
+    if args.resume and state_path.exists():
+        state = json.loads(state_path.read_text())
+        model = load_checkpoint(out, verify_hash=False)
+    else:
+        state = {"stage": 1, "step": 0, "history": []}
+        if args.preset not in PRESETS:
+            raise UserError(f"unknown preset {args.preset!r} (choose from {', '.join(PRESETS)})")
+        model = FreqNavModel(PRESETS[args.preset](routed=args.routed))
+        # Stop labels are one per episode: weight them up by the imbalance so the head learns them.
+        pos = float(data.arrays["stop"].mean())
+        model.config = model.config.replace(stop_pos_weight=float(min(50.0, (1 - pos) / max(pos, 1e-3))))
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    model.to(device)
+    steps_for = {1: args.stage1_steps, 2: args.stage2_steps}
+    t0 = time.perf_counter()
+    while state["stage"] <= 2:
+        stage = state["stage"]
+        model.set_stage(stage)
+        params = [p for p in model.parameters() if p.requires_grad]
+        opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+        if args.resume and state["step"] > 0:
+            _load_opt(opt, out / "train_state.safetensors")
+        net = model
+        if distributed:
+            net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+        total = steps_for[stage]
+        bar = _bar(total, state["step"], f"stage {stage}", rank == 0)
+        model.train()
+        while state["step"] < total:
+            idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world)
+            batch = data.batch(idx)
+            # Under DDP the gradient all-reduce hooks into the wrapper's forward (= forward_train).
+            losses = net(batch) if distributed else model.forward_train(batch)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            state["step"] += 1
+            if state["step"] % 25 == 0 or state["step"] == total:
+                rec = {k: round(float(v), 4) for k, v in losses.items()}
+                rec.update(stage=stage, step=state["step"], seconds=round(time.perf_counter() - t0, 1))
+                state["history"].append(rec)
+                bar.set_postfix({k: rec[k] for k in ("flow", "stop", "heatmap") if k in rec})
+            bar.update(1)
+            if rank == 0 and (state["step"] % args.save_every == 0 or state["step"] == total):
+                _save(model, opt, state, out, args, save_checkpoint)
+        bar.close()
+        state["stage"] += 1
+        state["step"] = 0
+        if rank == 0:
+            _save(model, None, state, out, args, save_checkpoint)
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return out
+
+
+def _batch_indices(n: int, bs: int, seed: int, stage: int, step: int, rank: int, world: int) -> np.ndarray:
+    """The data order is a pure function of (seed, stage, epoch, step): resuming replays it exactly."""
+    per_epoch = max(1, n // (bs * world))
+    epoch, pos = divmod(step, per_epoch)
+    order = np.random.default_rng([seed, stage, epoch]).permutation(n)
+    start = (pos * world + rank) * bs
+    return order[start:start + bs] if start + bs <= n else order[:bs]
+
+
+def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_checkpoint) -> None:  # type: ignore[no-untyped-def]
+    from safetensors.torch import save_file
+
+    meta = {"trained_by": "flightapp train", "preset": args.preset, "routed": args.routed, "seed": args.seed,
+            "data": str(args.data), "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
+            "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
+            "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
+    save_checkpoint(model, out, meta)
+    if opt is not None:
+        tensors = {}
+        for i, (pid, st) in enumerate(opt.state_dict()["state"].items()):
+            for k, v in st.items():
+                tensors[f"{pid}.{k}"] = v.detach().reshape(-1).clone() if v.ndim == 0 else v.detach().clone()
+        save_file(tensors, str(out / "train_state.safetensors"))
+    (out / "train_state.json").write_text(json.dumps(state))
+
+
+def _load_opt(opt, path: Path) -> None:  # type: ignore[no-untyped-def]
+    from safetensors.torch import load_file
+
+    if not path.exists():
+        return
+    tensors = load_file(str(path))
+    sd = opt.state_dict()
+    state: dict[int, dict[str, Any]] = {}
+    for key, v in tensors.items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = v.reshape(()) if name == "step" else v
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+def _bar(total: int, initial: int, desc: str, enabled: bool):  # type: ignore[no-untyped-def]
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit="step", file=sys.stderr, disable=not enabled)
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="flightapp train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default="data/seen", help="dataset directory from flightapp collect")
+    p.add_argument("--out", default="runs/freqnav-tiny", help="checkpoint directory")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--unrouted", action="store_true", help="the ablation: all 128 visual tokens")
+    p.add_argument("--stage1-steps", type=int, default=2000)
+    p.add_argument("--stage2-steps", type=int, default=2000)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save-every", type=int, default=500)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    a = p.parse_args(argv)
+    if a.batch_size < 1 or a.stage1_steps < 0 or a.stage2_steps < 0 or not math.isfinite(a.lr):
+        raise UserError("bad training arguments")
+    args = TrainArgs(Path(a.data), Path(a.out), a.preset, not a.unrouted, a.stage1_steps, a.stage2_steps,
+                     a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume, a.threads)
+    out = train(args)
+    if _dist()[0] == 0:
+        print(f"checkpoint: {out}")
+    return 0
