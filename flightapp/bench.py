@@ -25,11 +25,10 @@ def main(argv: list[str]) -> int:
               f"{'met' if min(res['front_fps'], res['down_fps']) >= 200 else 'NOT met'})")
     else:
         try:
-            from flightapp.freqnav.bench import bench_policy, format_report
+            from flightapp.freqnav.bench import bench_policy
         except ImportError as e:
             raise UserError(f"policy benchmark unavailable: {e}") from None
-        res = bench_policy(steps=args.steps)
-        print(format_report(res))
+        res = bench_policy(steps=args.steps)  # prints its table as it goes
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2, default=float))
     return 0

@@ -1,0 +1,184 @@
+"""FreqNav configuration: one dataclass, two presets, JSON round trip.
+
+Field names follow the preprint (Sec. 3): ``n_visual_tokens`` routed tokens of which
+``n_bank_tokens`` come from the chosen frequency bank, ``n_queries`` grounding queries on a
+``query_rows`` x ``query_cols`` grid, a DiT flow-matching head with ``euler_steps`` at inference.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal
+
+from mission.action import DEFAULT_ACTION_SPEC
+
+GRID = 8  # merged-patch grid per view (224 px / 14 px / 2)
+VIEW_PX = 224  # each view is 224 x 224 before stacking
+
+
+def _core_crop(n_core: int) -> tuple[int, int]:
+    """Most nearly square (rows, cols) low-frequency crop with rows * cols == n_core, both <= 8."""
+    best: tuple[int, int] | None = None
+    for rows in range(1, GRID + 1):
+        if n_core % rows == 0 and n_core // rows <= GRID and rows <= n_core // rows:
+            best = (rows, n_core // rows)  # the last hit is the squarest (rows grows, cols shrinks)
+    if best is None:
+        raise ValueError(f"a {n_core}-token core does not fit an 8x8 coefficient grid as a rectangle")
+    return best
+
+
+@dataclass
+class FreqNavConfig:
+    """Everything that fixes the model's shapes and its training losses."""
+
+    backbone: Literal["tiny", "qwen2.5-vl"] = "tiny"
+    hidden: int = 128  # backbone width H (Qwen: the LM hidden size, set from the checkpoint)
+
+    # tiny backbone
+    vision_input_px: int = 224  # each view is resized to this first when smaller (224 = no resize)
+    vision_channels: tuple[int, ...] = (32, 64)  # patchify conv width, then stride-2 stages to H at 8x8
+    seq_layers: int = 3
+    seq_heads: int = 4
+    seq_ff: int = 256
+    text_max_tokens: int = 16  # instruction tokens kept (targets are short descriptions)
+    text_dim: int = 384  # all-MiniLM-L6-v2 width
+
+    # Qwen2.5-VL backbone
+    qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
+    qwen_overrides: dict[str, Any] = field(default_factory=dict)  # Qwen2_5_VLConfig kwargs for random init
+    lora_r: int = 64
+    lora_alpha: int = 128
+    lora_dropout: float = 0.05
+    lora_targets: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+    # Frequency Token Router
+    routed: bool = True  # False = the unrouted ablation: all 128 visual tokens go to the backbone
+    n_visual_tokens: int = 50
+    n_bank_tokens: int = 10
+    gumbel_tau: float = 1.0
+
+    # Phase-dependent Grounding
+    n_queries: int = 128
+    query_rows: int = 16  # 8 rows front on top, 8 rows down below, as in the stacked image
+    query_cols: int = 8
+    grounding_horizon: int = 3  # h_g: the heatmap target is the expert waypoint this many steps ahead
+    heatmap_sigma_px: float = 28.0  # Gaussian target width, one grid cell of a 224 px view
+    grounded_source: Literal["head", "heatmap"] = "head"
+    grounded_threshold: float = 0.5  # on the grounded head's probability, or on the heatmap peak
+
+    # DiT action head
+    dit_hidden: int = 128
+    dit_blocks: int = 3
+    dit_heads: int = 4
+    dit_mlp_ratio: float = 4.0
+    chunk: int = 1  # K
+    action_dim: int = 3  # <dx, dz, dyaw>
+    euler_steps: int = 16
+    flow_eps: float = 1e-3  # tau ~ U(eps, 1 - eps)
+    state_dim: int = 6  # p_t (Observation.state_vector())
+    history_dim: int = 7  # h_t (inputs.history_vector(): prior bearing + previous action)
+
+    # action range (ActionSpec), used to normalise to [-1, 1]
+    dx_range: tuple[float, float] = (DEFAULT_ACTION_SPEC.dx_min, DEFAULT_ACTION_SPEC.dx_max)
+    dz_range: tuple[float, float] = (DEFAULT_ACTION_SPEC.dz_min, DEFAULT_ACTION_SPEC.dz_max)
+    dyaw_range: tuple[float, float] = (-DEFAULT_ACTION_SPEC.dyaw_max, DEFAULT_ACTION_SPEC.dyaw_max)
+
+    # losses
+    flow_weight: float = 1.0
+    stop_weight: float = 1.0
+    stop_pos_weight: float = 1.0  # raise when stop labels are rare (one or a few per episode)
+    heatmap_weight: float = 0.5
+    grounded_weight: float = 0.5
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.vision_channels = tuple(self.vision_channels)
+        self.lora_targets = tuple(self.lora_targets)
+        self.dx_range, self.dz_range, self.dyaw_range = (tuple(map(float, r)) for r in
+                                                         (self.dx_range, self.dz_range, self.dyaw_range))
+        if self.backbone not in ("tiny", "qwen2.5-vl"):
+            raise ValueError(f"unknown backbone {self.backbone!r} (tiny | qwen2.5-vl)")
+        if self.query_rows * self.query_cols != self.n_queries:
+            raise ValueError(f"n_queries {self.n_queries} != {self.query_rows} x {self.query_cols}")
+        if self.routed:
+            core = self.n_visual_tokens - self.n_bank_tokens
+            if core <= 0 or core % 2:
+                raise ValueError(f"n_visual_tokens - n_bank_tokens = {core} must be positive and even (two views)")
+            _core_crop(core // 2)
+            if not 0 < self.n_bank_tokens <= GRID * GRID:
+                raise ValueError(f"n_bank_tokens {self.n_bank_tokens} must be in 1..64")
+
+    # derived shapes -------------------------------------------------------------------------
+    @property
+    def n_core_per_view(self) -> int:
+        return (self.n_visual_tokens - self.n_bank_tokens) // 2
+
+    @property
+    def core_crop(self) -> tuple[int, int]:
+        """Low-pass crop (rows, cols) of the DCT coefficients; 20 tokens per view -> (4, 5)."""
+        return _core_crop(self.n_core_per_view)
+
+    @property
+    def n_vision_tokens(self) -> int:
+        """Visual tokens the backbone sequence actually sees (50 routed, 128 unrouted)."""
+        return self.n_visual_tokens if self.routed else 2 * GRID * GRID
+
+    # serialisation ---------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "FreqNavConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown FreqNavConfig keys: {sorted(unknown)}")
+        return cls(**d)
+
+    def to_json(self, path: str | Path | None = None) -> str:
+        text = json.dumps(self.to_dict(), indent=2, sort_keys=True)
+        if path is not None:
+            Path(path).write_text(text + "\n")
+        return text
+
+    @classmethod
+    def from_json(cls, text_or_path: str | Path) -> "FreqNavConfig":
+        p = Path(text_or_path) if not str(text_or_path).lstrip().startswith("{") else None
+        return cls.from_dict(json.loads(p.read_text() if p is not None else str(text_or_path)))
+
+    def replace(self, **changes: Any) -> "FreqNavConfig":
+        return FreqNavConfig.from_dict({**self.to_dict(), **changes})
+
+
+def tiny(**changes: Any) -> FreqNavConfig:
+    """CPU preset: trains on ~50k samples on 2 cores in well under an hour (see bench for step cost)."""
+    return FreqNavConfig(**changes)
+
+
+# A Qwen2.5-VL-3B-Instruct-shaped config for random init (only used when qwen_path is None).
+QWEN25_VL_3B = dict(
+    text_config=dict(hidden_size=2048, intermediate_size=11008, num_hidden_layers=36, num_attention_heads=16,
+                     num_key_value_heads=2, vocab_size=151936, max_position_embeddings=128000,
+                     rope_parameters={"rope_type": "default", "rope_theta": 1000000.0,
+                                      "mrope_section": [16, 24, 24]}),
+    vision_config=dict(depth=32, hidden_size=1280, intermediate_size=3420, num_heads=16, out_hidden_size=2048,
+                       patch_size=14, spatial_merge_size=2, temporal_patch_size=2, window_size=112,
+                       fullatt_block_indexes=[7, 15, 23, 31]),
+)
+
+
+def paper(qwen_path: str | None = None, **changes: Any) -> FreqNavConfig:
+    """The preprint's sizes: Qwen2.5-VL-3B + LoRA(64, 128, 0.05), 50/10 router, DiT 512 x 8 blocks x 8 heads."""
+    base = dict(backbone="qwen2.5-vl", hidden=2048, qwen_path=qwen_path,
+                qwen_overrides={} if qwen_path else QWEN25_VL_3B,
+                dit_hidden=512, dit_blocks=8, dit_heads=8, heatmap_weight=1.0, grounded_weight=0.5)
+    return FreqNavConfig(**{**base, **changes})
+
+
+PRESETS = {"tiny": tiny, "paper": paper}

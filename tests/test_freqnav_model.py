@@ -1,0 +1,203 @@
+"""FreqNavModel (tiny backbone, real frozen MiniLM): training signals, stages, checkpoints, policy, bench."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from flightapp.freqnav.config import tiny
+from flightapp.freqnav.model import FreqNavModel
+from flightapp.policy import Observation
+from mission.action import DEFAULT_ACTION_SPEC as SPEC
+from mission.spec import DirectionPrior
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def small(**kw):
+    """The tiny preset shrunk further so the tests stay fast on 2 cores."""
+    return tiny(hidden=64, vision_channels=(16, 32), seq_layers=1, seq_ff=128, dit_hidden=64, dit_blocks=2,
+                dit_heads=4, **kw)
+
+
+def make_batch(b: int = 8, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    state = rng.standard_normal((b, 6)).astype(np.float32)
+    act = np.stack([rng.uniform(SPEC.dx_min, SPEC.dx_max, b), rng.uniform(SPEC.dz_min, SPEC.dz_max, b),
+                    rng.uniform(-SPEC.dyaw_max, SPEC.dyaw_max, b)], axis=1).astype(np.float32)
+    heat = np.zeros((b, 16, 8), np.float32)
+    heat[np.arange(b), rng.integers(0, 16, b), rng.integers(0, 8, b)] = 1.0
+    return {"front": rng.integers(0, 255, (b, 224, 224, 3), dtype=np.uint8),
+            "down": rng.integers(0, 255, (b, 224, 224, 3), dtype=np.uint8),
+            "instruction": [("land on the red truck", "find the blue car")[i % 2] for i in range(b)],
+            "state": state, "history": rng.standard_normal((b, 7)).astype(np.float32), "action": act,
+            "stop": (state[:, 0] > 0).astype(np.float32), "heatmap": heat,
+            "target_visible": (state[:, 1] > 0).astype(np.float32)}
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple[FreqNavModel, dict, dict]:
+    """A small model trained jointly for 30 steps on one fixed batch, with losses before/after."""
+    torch.manual_seed(0)
+    model = FreqNavModel(small())
+    batch = make_batch(4)
+
+    def eval_losses() -> dict:
+        torch.manual_seed(123)  # same tau/eps draws before and after
+        model.eval()
+        with torch.no_grad():
+            out = {k: float(v) for k, v in model.forward_train(batch).items()}
+        model.train()
+        return out
+
+    before = eval_losses()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    model.train()
+    for _ in range(30):
+        loss = model.forward_train(batch)["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return model, before, eval_losses()
+
+
+def test_flow_matching_loss_falls() -> None:
+    """The DiT head alone on fixed contexts: the flow loss must fall well below its start."""
+    from flightapp.freqnav.dit import ActionHead
+
+    torch.manual_seed(0)
+    head = ActionHead(small(), 64)
+    q, st, hist = torch.randn(8, 128, 64), torch.randn(8, 6), torch.randn(8, 7)
+    a = torch.rand(8, 1, 3) * 2 - 1
+
+    def ev() -> float:
+        torch.manual_seed(1)  # the same tau/eps draws, 8 per sample, before and after
+        with torch.no_grad():
+            return float(head.loss(head.context(q.repeat(8, 1, 1), st.repeat(8, 1), hist.repeat(8, 1)),
+                                   a.repeat(8, 1, 1)))
+
+    opt = torch.optim.AdamW(head.parameters(), lr=3e-3)
+    before = ev()
+    for _ in range(70):
+        loss = head.loss(head.context(q, st, hist), a)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert ev() < 0.6 * before
+    x = head.sample(head.context(q, st, hist))
+    assert x.shape == (8, 1, 3) and x.abs().max() <= 1.0
+
+
+def test_stop_heatmap_grounded_losses_fall(trained) -> None:
+    _, before, after = trained
+    assert after["flow"] < before["flow"] * 1.2, (before, after)  # trained jointly, must not blow up
+    assert after["stop"] < 0.5 * before["stop"], (before, after)
+    assert after["heatmap"] < before["heatmap"] - 0.5, (before, after)
+    assert after["grounded"] < before["grounded"], (before, after)
+
+
+def test_predict_shapes_and_range(trained) -> None:
+    model, _, _ = trained
+    model.eval()
+    batch = make_batch(4, seed=1)
+    actions, stop, bank, heat = model.predict(batch)
+    assert actions.shape == (4, 1, 3) and stop.shape == (4,) and bank.shape == (4,) and heat.shape == (4, 16, 8)
+    assert (actions[..., 0] >= SPEC.dx_min - 1e-6).all() and (actions[..., 0] <= SPEC.dx_max + 1e-6).all()
+    assert (actions[..., 2].abs() <= SPEC.dyaw_max + 1e-6).all()
+    assert torch.allclose(heat.sum((1, 2)), torch.ones(4), atol=1e-5)
+    assert ((stop >= 0) & (stop <= 1)).all() and ((bank >= 0) & (bank < 6)).all()
+
+
+def test_stages_select_trainable_parts() -> None:
+    model = FreqNavModel(small())
+    batch = make_batch(2)
+    model.set_stage(2).train()
+    model.forward_train(batch)["total"].backward()
+    assert all(p.grad is None for p in model.backbone.parameters())
+    assert all(p.grad is None for p in model.router.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.action_head.parameters())
+    model.zero_grad(set_to_none=True)
+    model.set_stage(1)
+    model.forward_train(batch)["total"].backward()
+    assert all(p.grad is None for p in model.action_head.parameters())
+    assert model.router.route.weight.grad is not None and model.router.route.weight.grad.abs().sum() > 0
+    assert model.num_parameters(trainable_only=True) < model.num_parameters()
+
+
+def test_checkpoint_round_trip_identical(trained, tmp_path: Path) -> None:
+    model, _, _ = trained
+    model.eval()
+    path = save_checkpoint(model, tmp_path / "ck", meta={"steps": 60})
+    size = (path / "model.safetensors").stat().st_size
+    assert size < 5e6  # MiniLM (90 MB) is not inside
+    again = load_checkpoint(path)
+    assert not any("minilm" in k.lower() or "bert" in k.lower() for k in again.state_dict())
+    batch = make_batch(3, seed=2)
+    a = model.predict(batch, generator=torch.Generator().manual_seed(5))
+    b = again.predict(batch, generator=torch.Generator().manual_seed(5))
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+
+
+def test_checkpoint_errors(trained, tmp_path: Path) -> None:
+    model, _, _ = trained
+    path = save_checkpoint(model, tmp_path / "ck")
+    with pytest.raises(CheckpointError, match="no such directory"):
+        load_checkpoint(tmp_path / "nothing")
+    weights = path / "model.safetensors"
+    good = weights.read_bytes()
+    weights.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(CheckpointError, match="sha256"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_checkpoint(path, verify_hash=False)
+    weights.write_bytes(good)
+    cfg = (path / "config.json").read_text()
+    (path / "config.json").write_text(cfg.replace('"dit_hidden": 64', '"dit_hidden": 96'))
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_checkpoint(path)
+    (path / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="config.json"):
+        load_checkpoint(path)
+    (path / "config.json").unlink()
+    with pytest.raises(CheckpointError, match="missing config.json"):
+        load_checkpoint(path)
+    for e in (CheckpointError("x"),):
+        assert isinstance(e, ValueError)
+
+
+def test_policy_protocol(trained) -> None:
+    from flightapp.freqnav.policy import FreqNavPolicy
+
+    model, _, _ = trained
+    pol = FreqNavPolicy(model)
+    pol.reset("land on the red truck")
+    rng = np.random.default_rng(0)
+    obs = Observation(step=0, capture_time_s=0.0, front=rng.integers(0, 255, (224, 224, 3), dtype=np.uint8),
+                      down=rng.integers(0, 255, (120, 160, 3), dtype=np.uint8), instruction="land on the red truck",
+                      prior=DirectionPrior(0.3, "front-right", 80.0, False), position_ned=np.zeros(3),
+                      velocity_ned=np.array([1.0, 0.0, 0.0]), yaw_rad=0.1, altitude_m=10.0)
+    r1 = pol.predict(obs)
+    assert pol.name == "freqnav" and isinstance(r1.grounded, bool) and 0 <= r1.stop_prob <= 1
+    assert r1.heatmap.shape == (16, 8) and r1.bank in range(6) and r1.info["bank_name"].split("-")[0] in ("front", "down")
+    assert SPEC.dx_min <= r1.waypoint.dx <= SPEC.dx_max and abs(r1.waypoint.dyaw) <= SPEC.dyaw_max + 1e-9
+    assert math.isfinite(r1.confidence)
+    pol.reset("land on the red truck")
+    r2 = pol.predict(obs)  # same seed after reset -> same answer
+    assert r2.waypoint == r1.waypoint
+    r1.for_state_machine()
+
+
+def test_bench_keys() -> None:
+    from flightapp.freqnav.bench import bench_policy
+
+    out = bench_policy(configs=("tiny",), steps=2, warmup=0, print_fn=None)
+    t = out["configs"]["tiny"]
+    assert t["routed"]["visual_tokens"] == 50 and t["unrouted"]["visual_tokens"] == 128
+    assert t["unrouted"]["seq_len"] - t["routed"]["seq_len"] == 78
+    assert out["speedup_routed_vs_unrouted"] > 0 and "p95_ms" in t["routed"]["action_head"]
