@@ -212,7 +212,11 @@ class MissionRunner:
         t0 = time.perf_counter()
         result: PolicyResult | None = None
         if self.clock.lockstep:
-            result = self.policy.predict(obs)
+            try:
+                result = self.policy.predict(obs)
+            except Exception as e:  # a crashing policy must not crash the flight: hover and ask again
+                self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")
+                result = None
         else:
             if self._pending is not None and not self._pending.done():
                 result = None  # the previous call is still running: its answer would be stale

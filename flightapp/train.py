@@ -80,6 +80,7 @@ class TrainArgs:
     save_every: int = 500
     resume: bool = False
     threads: int = 0
+    stop_after: int | None = None  # steps this invocation; then save and exit (--resume continues)
 
 
 def _dist():  # type: ignore[no-untyped-def]
@@ -123,6 +124,7 @@ def train(args: TrainArgs) -> Path:
     model.to(device)
     steps_for = {1: args.stage1_steps, 2: args.stage2_steps}
     t0 = time.perf_counter()
+    done_here = 0
     while state["stage"] <= 2:
         stage = state["stage"]
         model.set_stage(stage)
@@ -138,6 +140,8 @@ def train(args: TrainArgs) -> Path:
         model.train()
         while state["step"] < total:
             idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world)
+            # Noise (Gumbel, flow time, eps) is a function of (seed, stage, step, rank) too: resumes are exact.
+            torch.manual_seed(((args.seed * 7 + stage) * 1_000_003 + state["step"]) * 16 + rank)
             batch = data.batch(idx)
             # Under DDP the gradient all-reduce hooks into the wrapper's forward (= forward_train).
             losses = net(batch) if distributed else model.forward_train(batch)
@@ -147,13 +151,20 @@ def train(args: TrainArgs) -> Path:
             opt.step()
             state["step"] += 1
             if state["step"] % 25 == 0 or state["step"] == total:
-                rec = {k: round(float(v), 4) for k, v in losses.items()}
+                rec = {k: round(float(v.detach()), 4) for k, v in losses.items()}
                 rec.update(stage=stage, step=state["step"], seconds=round(time.perf_counter() - t0, 1))
                 state["history"].append(rec)
                 bar.set_postfix({k: rec[k] for k in ("flow", "stop", "heatmap") if k in rec})
             bar.update(1)
-            if rank == 0 and (state["step"] % args.save_every == 0 or state["step"] == total):
+            done_here += 1
+            budget_spent = args.stop_after is not None and done_here >= args.stop_after
+            if rank == 0 and (state["step"] % args.save_every == 0 or state["step"] == total or budget_spent):
                 _save(model, opt, state, out, args, save_checkpoint)
+            if budget_spent and state["step"] < total:
+                bar.close()
+                if distributed:
+                    dist.destroy_process_group()
+                return out
         bar.close()
         state["stage"] += 1
         state["step"] = 0
@@ -198,10 +209,12 @@ def _load_opt(opt, path: Path) -> None:  # type: ignore[no-untyped-def]
         return
     tensors = load_file(str(path))
     sd = opt.state_dict()
+    params = [p for group in opt.param_groups for p in group["params"]]
     state: dict[int, dict[str, Any]] = {}
     for key, v in tensors.items():
         pid, name = key.split(".", 1)
-        state.setdefault(int(pid), {})[name] = v.reshape(()) if name == "step" else v
+        # safetensors keeps no 0-d tensors: restore each buffer to its parameter's shape.
+        state.setdefault(int(pid), {})[name] = v.reshape(()) if name == "step" else v.reshape(params[int(pid)].shape)
     sd["state"] = state
     opt.load_state_dict(sd)
 
@@ -228,11 +241,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    p.add_argument("--stop-after", type=int, help="train this many steps now, then save (resume later)")
     a = p.parse_args(argv)
     if a.batch_size < 1 or a.stage1_steps < 0 or a.stage2_steps < 0 or not math.isfinite(a.lr):
         raise UserError("bad training arguments")
     args = TrainArgs(Path(a.data), Path(a.out), a.preset, not a.unrouted, a.stage1_steps, a.stage2_steps,
-                     a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume, a.threads)
+                     a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume, a.threads, a.stop_after)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

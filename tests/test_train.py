@@ -1,0 +1,66 @@
+"""`flightapp collect` + `flightapp train` on a tiny dataset: checkpoints, resume, determinism, DDP."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from flightapp.collect import collect
+from flightapp.freqnav.checkpoint import load_checkpoint
+from flightapp.train import ShardDataset, TrainArgs, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("data")
+    meta = collect(out, "seen", episodes=2, workers=1, noise=0.3, beta=1.0, checkpoint=None, max_steps=12)
+    assert meta["samples"] > 10 and meta["format_version"] == 1
+    return out
+
+
+def test_collected_samples_are_labelled_consistently(dataset: Path) -> None:
+    data = ShardDataset(dataset)
+    b = data.batch(np.arange(4))
+    assert b["front"].shape == (4, 224, 224, 3) and b["front"].dtype == np.uint8
+    assert b["action"].shape == (4, 3) and b["heatmap"].shape == (4, 16, 8)
+    sums = data.arrays["heatmap"].reshape(len(data), -1).sum(1)
+    assert np.all((np.abs(sums - 1) < 1e-4) | (sums == 0)) and (sums > 0).mean() > 0.5
+    assert np.all(data.arrays["action"][:, 0] <= 6.0 + 1e-6)
+
+
+def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
+    train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
+                    resume=resume, threads=1, stop_after=stop_after))
+    return load_file(str(out / "model.safetensors"))
+
+
+def test_training_is_deterministic_and_resumable(dataset: Path, tmp_path: Path) -> None:
+    a = run(dataset, tmp_path / "a")
+    b = run(dataset, tmp_path / "b")
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+    # Interrupted after 2 steps of stage 1, then resumed: the same weights as the straight run.
+    partial = run(dataset, tmp_path / "c", stop_after=2)
+    assert not all(np.array_equal(a[k], partial[k]) for k in a)
+    c = run(dataset, tmp_path / "c", resume=True)
+    assert all(np.allclose(a[k], c[k], atol=1e-6) for k in a)
+    assert load_checkpoint(tmp_path / "c").config.routed
+
+
+def test_torchrun_ddp_with_two_gloo_processes(dataset: Path, tmp_path: Path, free_port) -> None:  # type: ignore[no-untyped-def]
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                           "--master_addr", "127.0.0.1", "--master_port", str(free_port("tcp")), "-m", "flightapp.cli", "train",
+                           "--data", str(dataset), "--out", str(out), "--stage1-steps", "2", "--stage2-steps", "2",
+                           "--batch-size", "2", "--threads", "1"],
+                          capture_output=True, text=True, timeout=600, cwd=REPO, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert load_checkpoint(out).num_parameters() > 0
