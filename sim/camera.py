@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from sim.rotations import quat_from_euler, quat_to_matrix
 from sim.world import Box, Road, World, WorldObject
 
 IMAGE_SIZE = 224
@@ -51,35 +52,9 @@ _SHIFT = 4  # fillConvexPoly fixed-point bits: sub-pixel accurate edges
 _SUN_NE = (math.cos(math.radians(135.0)), math.sin(math.radians(135.0)))  # sun from the south-east
 
 
-def quat_to_rot(q: np.ndarray | tuple[float, float, float, float]) -> np.ndarray:
-    """Rotation matrix (body -> NED) of a unit quaternion (w, x, y, z); normalises q."""
-    w, x, y, z = (float(c) for c in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if n == 0.0:
-        raise ValueError("zero quaternion")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def euler_to_quat(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """Quaternion (w, x, y, z) body -> NED from ZYX Euler angles (rad)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return np.array(
-        [
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        ]
-    )
+# Kept under the camera's names for its callers; the maths lives in sim/rotations.py.
+quat_to_rot = quat_to_matrix
+euler_to_quat = quat_from_euler
 
 
 def _rot_y(angle: float) -> np.ndarray:

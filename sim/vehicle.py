@@ -22,10 +22,9 @@ from sim.controller import (
     Mixer,
     PositionVelocityController,
     limit_velocity,
-    quat_from_euler,
-    wrap_pi,
 )
 from sim.dynamics import Environment, QuadDynamics, QuadParams
+from sim.rotations import quat_from_euler, wrap_pi
 from sim.state import BatteryState, CommandResult, FlightMode, GeoPoint, StatusText, VehicleState
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
