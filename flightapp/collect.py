@@ -75,9 +75,11 @@ _LEARNER: dict[str, Any] = {}
 
 def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     """One kinematic episode -> arrays of its samples (see the module docstring)."""
+    import torch
+
+    from flightapp.freqnav.config import tiny
     from flightapp.freqnav.grounding import heatmap_target
     from flightapp.freqnav.inputs import ActionNormalizer, history_vector
-    from flightapp.freqnav.config import tiny
     from flightapp.mcap_log import encode_jpeg
     from flightapp.policy import Observation
     from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
@@ -85,8 +87,6 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     from sim.camera import CameraRig, euler_to_quat
     from sim.expert import Expert
     from sim.scenario import random_scenario
-
-    import torch
 
     spec = DEFAULT_ACTION_SPEC
     rng = np.random.default_rng([COLLECT_SEED_BASE[job.split], job.index])

@@ -58,9 +58,9 @@ def _policy(name: str, scenario, checkpoint: str | None):  # type: ignore[no-unt
 def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     """Fly one episode in lockstep and return its metrics inputs (plain types, for pickling)."""
     from flightapp.cameras import SimCameraSource
+    from flightapp.collect import rough_target_for
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
-    from flightapp.collect import rough_target_for
     from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.state import GeoPoint

@@ -105,7 +105,7 @@ class MavsdkVehicle:
 
         try:
             await asyncio.wait_for(healthy(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise VehicleError(f"vehicle on {self.url} not healthy (position/home) within {timeout_s:.0f} s") from None
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s

@@ -25,7 +25,7 @@ import re
 import threading
 import time
 from collections.abc import Callable, Sequence
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
@@ -55,9 +55,9 @@ except ImportError:  # pragma: no cover - only without lz4
 __all__ = [
     "CHUNK_SIZE",
     "COMPRESSION",
+    "MAX_CHUNK_AGE_S",
     "FlightLog",
     "LogError",
-    "MAX_CHUNK_AGE_S",
     "Topics",
     "encode_jpeg",
     "json_safe",
@@ -255,7 +255,7 @@ class FlightLog:
             log_dir.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise LogError(f"cannot create log directory {log_dir}: {e.strerror or e}") from e
-        stem = f"{datetime.now(timezone.utc):%Y%m%dT%H%M%SZ}-{slugify(slug)}"
+        stem = f"{datetime.now(UTC):%Y%m%dT%H%M%SZ}-{slugify(slug)}"
         for n in range(1, 100):  # two flights in the same second get -2, -3, ... (never overwrite)
             path = log_dir / (f"{stem}.mcap" if n == 1 else f"{stem}-{n}.mcap")
             try:

@@ -224,7 +224,7 @@ class MissionRunner:
                 self._pending = asyncio.ensure_future(asyncio.to_thread(self.policy.predict, obs))
                 try:
                     result = await asyncio.wait_for(asyncio.shield(self._pending), deadline)
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     result = None
                 except Exception as e:  # a crashing policy must not crash the flight
                     self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")

@@ -40,13 +40,7 @@ class MissionSpecError(ValueError):
 
 # Words that can make up an instruction without naming anything to land on.
 _STOP_WORDS = frozenset(
-    """
-    a an the this that these those it its there here me us my our your please now then and or
-    land landing lands go fly flying find search look seek locate reach approach head move navigate
-    descend hover stop turn come get set touch down up over onto on to at in into near by next
-    of off for from with toward towards top front behind left right forward back straight
-    target object thing something somewhere anything place spot area location destination
-    """.split()
+    ["a", "an", "the", "this", "that", "these", "those", "it", "its", "there", "here", "me", "us", "my", "our", "your", "please", "now", "then", "and", "or", "land", "landing", "lands", "go", "fly", "flying", "find", "search", "look", "seek", "locate", "reach", "approach", "head", "move", "navigate", "descend", "hover", "stop", "turn", "come", "get", "set", "touch", "down", "up", "over", "onto", "on", "to", "at", "in", "into", "near", "by", "next", "of", "off", "for", "from", "with", "toward", "towards", "top", "front", "behind", "left", "right", "forward", "back", "straight", "target", "object", "thing", "something", "somewhere", "anything", "place", "spot", "area", "location", "destination"]
 )
 _WORD = re.compile(r"[^\W\d_]+")
 

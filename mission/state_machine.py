@@ -418,12 +418,12 @@ class MissionStateMachine:
 
 
 __all__ = [
+    "NO_EVENTS",
     "AbortAction",
     "Command",
     "Decision",
     "MissionOutcome",
     "MissionStateMachine",
-    "NO_EVENTS",
     "OperatorEvents",
     "Phase",
     "PolicyOutput",

@@ -221,7 +221,7 @@ class ControlClient:
     def close(self) -> None:
         self._sock.close()
 
-    def __enter__(self) -> "ControlClient":
+    def __enter__(self) -> ControlClient:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -65,12 +65,12 @@ class Expert:
         self.cruise_alt_m = cruise_alt_m
 
     @classmethod
-    def for_world(cls, world: World, spec: ActionSpec = DEFAULT_ACTION_SPEC) -> "Expert":
+    def for_world(cls, world: World, spec: ActionSpec = DEFAULT_ACTION_SPEC) -> Expert:
         target = world.target
         return cls(None if target is None else (target.north, target.east), spec)
 
     @classmethod
-    def for_scenario(cls, scenario: Scenario, spec: ActionSpec = DEFAULT_ACTION_SPEC) -> "Expert":
+    def for_scenario(cls, scenario: Scenario, spec: ActionSpec = DEFAULT_ACTION_SPEC) -> Expert:
         return cls.for_world(scenario.world(), spec)
 
     def desired_altitude(self, distance_m: float) -> float:

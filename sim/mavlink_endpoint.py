@@ -13,8 +13,9 @@ import math
 import socket
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink

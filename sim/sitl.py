@@ -15,9 +15,10 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from sim.control_port import ControlPort
 from sim.mavlink_endpoint import MavlinkEndpoint
@@ -186,7 +187,7 @@ class SitlThread:
         finally:
             self._ready.set()
 
-    def __enter__(self) -> "SitlThread":
+    def __enter__(self) -> SitlThread:
         self.start()
         return self
 

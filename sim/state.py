@@ -29,7 +29,7 @@ class FlightMode(enum.Enum):
         return (main << 16) | (sub << 24)
 
     @classmethod
-    def from_custom_mode(cls, custom_mode: int) -> "FlightMode | None":
+    def from_custom_mode(cls, custom_mode: int) -> FlightMode | None:
         main = (custom_mode >> 16) & 0xFF
         sub = (custom_mode >> 24) & 0xFF
         for mode in cls:

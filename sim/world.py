@@ -8,8 +8,8 @@ A world is a pure function of its arguments: the same seed gives the same world.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -11,9 +11,9 @@ pytest.importorskip("peft", reason="peft is not installed")
 if not hasattr(transformers, "Qwen2_5_VLForConditionalGeneration"):
     pytest.skip(f"transformers {transformers.__version__} has no Qwen2.5-VL classes", allow_module_level=True)
 
-from flightapp.freqnav.backbones import tiny_qwen_overrides  # noqa: E402
-from flightapp.freqnav.config import FreqNavConfig  # noqa: E402
-from flightapp.freqnav.model import FreqNavModel  # noqa: E402
+from flightapp.freqnav.backbones import tiny_qwen_overrides
+from flightapp.freqnav.config import FreqNavConfig
+from flightapp.freqnav.model import FreqNavModel
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -10,8 +10,15 @@ import torch
 
 from flightapp.freqnav.config import FreqNavConfig, paper, tiny
 from flightapp.freqnav.grounding import heatmap_loss, heatmap_target, sincos_2d
-from flightapp.freqnav.router import (BANK_NAMES, FrequencyTokenRouter, band_masks, dct2, dct_matrix, idct2,
-                                      straight_through_gumbel)
+from flightapp.freqnav.router import (
+    BANK_NAMES,
+    FrequencyTokenRouter,
+    band_masks,
+    dct2,
+    dct_matrix,
+    idct2,
+    straight_through_gumbel,
+)
 
 H, TEXT = 16, 12
 

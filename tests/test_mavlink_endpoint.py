@@ -410,7 +410,7 @@ def test_control_port_commands_and_bad_input() -> None:
             try:
                 raw.settimeout(0.01)
                 buf += raw.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 pass
         replies = [json.loads(line) for line in buf.splitlines()]
         assert [r["ok"] for r in replies] == [False, False, False, True]

@@ -269,7 +269,7 @@ def test_unwritable_log_dir(tmp_path: Path) -> None:
 
 
 def test_slow_topics_reach_disk_within_max_chunk_age(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import flightapp.mcap_log as mcap_log
+    from flightapp import mcap_log
 
     monkeypatch.setattr(mcap_log, "MAX_CHUNK_AGE_S", 0.05)
     log = _open(tmp_path)

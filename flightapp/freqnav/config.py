@@ -134,7 +134,7 @@ class FreqNavConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "FreqNavConfig":
+    def from_dict(cls, d: dict[str, Any]) -> FreqNavConfig:
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
@@ -148,11 +148,11 @@ class FreqNavConfig:
         return text
 
     @classmethod
-    def from_json(cls, text_or_path: str | Path) -> "FreqNavConfig":
+    def from_json(cls, text_or_path: str | Path) -> FreqNavConfig:
         p = Path(text_or_path) if not str(text_or_path).lstrip().startswith("{") else None
         return cls.from_dict(json.loads(p.read_text() if p is not None else str(text_or_path)))
 
-    def replace(self, **changes: Any) -> "FreqNavConfig":
+    def replace(self, **changes: Any) -> FreqNavConfig:
         return FreqNavConfig.from_dict({**self.to_dict(), **changes})
 
 

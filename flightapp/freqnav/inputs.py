@@ -23,7 +23,8 @@ Numpy arrays or torch tensors are both accepted; ``to_tensors`` moves them to th
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch

@@ -18,8 +18,9 @@ Training stages (``set_stage``), after the preprint's two-stage paradigm:
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -79,7 +80,7 @@ class FreqNavModel(nn.Module):
     def perception_parameters(self) -> list[nn.Parameter]:
         return [*self.backbone.perception_parameters(), *self.router.parameters(), *self.grounding.parameters()]
 
-    def set_stage(self, stage: int) -> "FreqNavModel":
+    def set_stage(self, stage: int) -> FreqNavModel:
         """0 = joint, 1 = perception (backbone/LoRA + router + grounding), 2 = DiT + stop head."""
         if stage not in (0, 1, 2):
             raise ValueError(f"stage must be 0, 1 or 2, got {stage}")

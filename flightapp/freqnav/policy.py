@@ -55,7 +55,7 @@ class FreqNavPolicy:
         self.reset("")
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs) -> "FreqNavPolicy":
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs) -> FreqNavPolicy:
         from flightapp.freqnav.checkpoint import load_checkpoint
 
         return cls(load_checkpoint(path, device=device), **kwargs)
