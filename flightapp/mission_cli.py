@@ -34,7 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="URL", help="fly an external vehicle, e.g. udpin://0.0.0.0:14540")
     p.add_argument("--scenario", metavar="FILE", help="SITL world (JSON/TOML); default: the red-truck scenario")
     p.add_argument("--mission", metavar="FILE", help="mission spec TOML (envelope, timeouts, thresholds)")
-    p.add_argument("--policy", default="baseline", help="baseline (default), oracle (tests only), random, fixed")
+    p.add_argument("--policy", default="baseline",
+                   help="freqnav, freqnav-unrouted, baseline (default), oracle (tests only), random, fixed")
+    p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the one shipped in the package)")
     p.add_argument("--log-dir", default="logs", help="where the MCAP goes (default logs/)")
     p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     p.add_argument("--lockstep", action="store_true", help="in-process sim, faster than real time, no MAVLink")
@@ -71,7 +73,7 @@ def main(argv: list[str]) -> int:
         raise UserError("--speed must be > 0")
     from flightapp.policies import make_policy
 
-    policy = make_policy(args.policy, scenario)
+    policy = make_policy(args.policy, scenario, checkpoint=args.checkpoint)
     log = _open_log(args.log_dir, spec.instruction)
     try:
         result, target, log_path = asyncio.run(_fly(args, spec, scenario, policy, log))

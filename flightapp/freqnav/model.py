@@ -18,6 +18,7 @@ Training stages (``set_stage``), after the preprint's two-stage paradigm:
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -153,7 +154,10 @@ class FreqNavModel(nn.Module):
         per = self.perceive(batch, stochastic=False)
         ctx = self.action_head.context(per.q_states, batch["state"], batch["history"])
         a = self.action_head.sample(ctx, steps, generator)
-        return Prediction(self.normalizer.denormalize(a.float()), torch.sigmoid(self.action_head.stop_logit(ctx)),
+        # The stop head trains with pos_weight w against the ~1-in-50 stop imbalance, which inflates its
+        # odds by w; shifting the logit by log w gives back a calibrated probability for the 0.5 threshold.
+        stop_logit = self.action_head.stop_logit(ctx) - math.log(max(self.config.stop_pos_weight, 1.0))
+        return Prediction(self.normalizer.denormalize(a.float()), torch.sigmoid(stop_logit),
                           per.bank, heatmap_probs(per.heatmap_logits), torch.sigmoid(per.grounded_logit))
 
     def extra_weight_exclusions(self) -> set[str]:
