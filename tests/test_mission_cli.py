@@ -113,3 +113,16 @@ def test_absent_target_ends_at_the_horizon_without_landing_on_a_distractor(tmp_p
     # The abort returns home and lands there (RTL), not on anything it flew over.
     x, y, _ = out["final_position_ned"]
     assert (x * x + y * y) ** 0.5 < 5.0 and out["landed"]
+
+
+def test_missing_or_corrupt_checkpoint(tmp_path: Path) -> None:
+    proc = flightapp("mission", "land on the red truck", "--lockstep", "--policy", "freqnav",
+                     "--checkpoint", str(tmp_path / "none"), "--log-dir", str(tmp_path))
+    assert_one_line_error(proc, "none")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "config.json").write_text("{}")
+    (bad / "model.safetensors").write_bytes(b"not a safetensors file")
+    proc = flightapp("mission", "land on the red truck", "--lockstep", "--policy", "freqnav",
+                     "--checkpoint", str(bad), "--log-dir", str(tmp_path))
+    assert_one_line_error(proc)

@@ -139,3 +139,18 @@ def test_sigkilled_mission_leaves_a_readable_repairable_log(sim: Sim, tmp_path: 
     assert len(steps) >= 2 and steps == list(range(steps[0], steps[0] + len(steps)))
     fixed = repair(log, tmp_path / "fixed.mcap")
     assert fixed.finalised and fixed.message_count >= info.message_count
+
+
+def test_short_mission_with_the_shipped_freqnav_checkpoint(tmp_path: Path) -> None:
+    proc = mission("land on the red truck", "--policy", "freqnav", "--speed", str(SPEED), "--max-steps", "12",
+                   "--json", "--log-dir", str(tmp_path))
+    out_s, err = proc.communicate(timeout=240)
+    assert proc.returncode in (0, 1), err[-2000:]
+    out = json.loads(out_s)
+    assert out["steps"] >= 12 and out["path_length_m"] > 5.0, out
+    outputs = [m.data for m in read_messages(Path(out["log_path"]), ["/policy/output"])]
+    answered = [o for o in outputs if o["answered"]]
+    assert len(answered) >= 10 and all(o["policy"] == "freqnav" for o in outputs)
+    # The routed model reports which of the six frequency banks it chose, and its grounding heatmap.
+    assert all(0 <= o["bank"] < 6 and o["info"]["bank_name"] for o in answered)
+    assert all(len(o["heatmap"]) == 16 and len(o["heatmap"][0]) == 8 for o in answered)
