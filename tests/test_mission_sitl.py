@@ -84,6 +84,19 @@ def test_default_mission_lands_on_the_red_truck_through_mavsdk(tmp_path: Path) -
     assert inspect(Path(out["log_path"])).finalised
 
 
+def test_absent_target_ends_at_the_horizon_at_home_through_mavsdk(tmp_path: Path) -> None:
+    proc = mission("land on the red truck", "--scenario", str(SCENARIO_DIR / "absent_target.json"),
+                   "--speed", str(SPEED), "--max-steps", "25", "--json", "--log-dir", str(tmp_path))
+    out_s, err = proc.communicate(timeout=240)
+    assert proc.returncode == 1, err[-2000:]
+    out = json.loads(out_s)
+    # The baseline searched, found no red truck among the red cars and blue trucks, and said so.
+    assert out["reason"] == "horizon" and not out["policy_stopped"] and out["target"] is None, out
+    x, y, _ = out["final_position_ned"]
+    assert out["landed"] and (x * x + y * y) ** 0.5 < 5.0  # returned home and landed there
+    assert out["path_length_m"] > 30.0
+
+
 def test_pilot_takeover_from_the_sim_stops_commanding_at_once(sim: Sim, tmp_path: Path) -> None:
     proc = mission(*connect_args(sim, tmp_path), "--policy", "oracle")
     with sim.control() as ctl:
