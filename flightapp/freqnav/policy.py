@@ -42,6 +42,7 @@ class FreqNavPolicy:
 
     def __init__(self, model: FreqNavModel, name: str = "freqnav", seed: int = 0, threads: int | None = None,
                  grounded_threshold: float | None = None) -> None:
+        self._warm: set[str] = set()
         self.name = name
         self.model = model.eval()
         self.seed = seed
@@ -62,6 +63,15 @@ class FreqNavPolicy:
 
     def reset(self, instruction: str) -> None:
         self._instruction = instruction
+        if instruction not in self._warm:
+            # Warm up before the flight, not at its first deadline: the first call loads the text
+            # encoder, encodes the instruction and initialises torch's kernels (seconds on a CPU).
+            blank = np.zeros((224, 224, 3), dtype=np.uint8)
+            batch = {"front": blank[None], "down": blank[None], "instruction": [instruction],
+                     "state": np.zeros((1, 6), np.float32), "history": np.zeros((1, 7), np.float32)}
+            with torch.inference_mode():
+                self.model.predict(batch)
+            self._warm.add(instruction)
         self._prev[:] = 0.0
         self._gen.manual_seed(self.seed)  # same noise sequence every episode: reproducible flights
 
