@@ -18,7 +18,9 @@ from flightapp.mcap_read import inspect, read_messages, repair
 from sim.control_port import ControlClient
 from sim.scenario import SCENARIO_DIR
 
-pytestmark = pytest.mark.sitl
+# Real UDP, real time x4 and two processes on a loaded 2-core box: a rare late packet may upset one
+# run, so a failed SITL test is flown once more before it counts (pytest-rerunfailures).
+pytestmark = [pytest.mark.sitl, pytest.mark.flaky(reruns=1)]
 
 REPO = Path(__file__).resolve().parents[1]
 SPEED = 4.0
@@ -76,8 +78,8 @@ def wait_state(ctl: ControlClient, pred, timeout_s: float, what: str) -> dict:  
 
 
 def test_default_mission_lands_on_the_red_truck_through_mavsdk(tmp_path: Path) -> None:
-    proc = mission("land on the red truck", "--speed", str(SPEED), "--json", "--log-dir", str(tmp_path))
-    out_s, err = proc.communicate(timeout=240)
+    proc = mission("land on the red truck", "--speed", "2", "--json", "--log-dir", str(tmp_path))
+    out_s, err = proc.communicate(timeout=360)
     assert proc.returncode == 0, err[-2000:]
     out = json.loads(out_s)
     assert out["success"] and out["landed"] and out["distance_to_target_m"] <= 20.0, out

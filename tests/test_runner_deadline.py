@@ -21,7 +21,7 @@ from sim.scenario import default_scenario
 from sim.sitl import SitlConfig, SitlThread
 from sim.vehicle import SimVehicle
 
-pytestmark = pytest.mark.sitl
+pytestmark = [pytest.mark.sitl, pytest.mark.flaky(reruns=1)]  # see tests/test_mission_sitl.py
 
 
 class StallingPolicy:

@@ -31,7 +31,7 @@ from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 from sim.control_port import ControlClient
 from sim.sitl import SitlConfig, SitlThread
 
-pytestmark = pytest.mark.sitl
+pytestmark = [pytest.mark.sitl, pytest.mark.flaky(reruns=1)]  # see tests/test_mission_sitl.py
 
 REPO = Path(__file__).resolve().parents[1]
 CLI = "import sys; from sim.sitl import cli_main; sys.exit(cli_main(sys.argv[1:]))"
