@@ -63,14 +63,12 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.runner import MissionRunner, RunnerConfig
     from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
-    from sim.state import GeoPoint
+    from sim.sitl import scenario_vehicle_kwargs
     from sim.vehicle import SimVehicle
 
     scenario = episode_scenario(ep.split, ep.index)
     world = scenario.world()
-    home = GeoPoint(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
-    sim = SimVehicle(home=home, seed=ep.index, start_ned=(scenario.start.north_m, scenario.start.east_m, 0.0),
-                     start_yaw_rad=scenario.start.yaw_rad)
+    sim = SimVehicle(seed=ep.index, **scenario_vehicle_kwargs(scenario))
     rough = rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index)
     spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps))
     policy = _policy(ep.policy, scenario, ep.checkpoint)

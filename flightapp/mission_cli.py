@@ -231,11 +231,9 @@ def _on_signal(operator: OperatorInbox, sig: int) -> None:
 
 
 def _sim_vehicle(scenario, seed: int, cls):  # type: ignore[no-untyped-def]
-    from sim.state import GeoPoint
+    from sim.sitl import scenario_vehicle_kwargs
 
-    home = GeoPoint(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
-    return cls(home=home, seed=seed, start_ned=(scenario.start.north_m, scenario.start.east_m, 0.0),
-               start_yaw_rad=scenario.start.yaw_rad)
+    return cls(seed=seed, **scenario_vehicle_kwargs(scenario))
 
 
 def _scenario_file(path: str | None) -> Path:

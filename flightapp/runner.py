@@ -23,7 +23,7 @@ from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from flightapp.policy import Observation, Policy, PolicyResult
 from flightapp.vehicle import Telemetry, Vehicle, VehicleError
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
-from mission.spec import MissionSpec, direction_prior
+from mission.spec import MissionSpec, direction_prior, wrap_pi
 from mission.state_machine import (
     Command,
     Decision,
@@ -362,7 +362,7 @@ class MissionRunner:
             else:
                 remaining = max(t_end - self.clock.now(), 0.3)
                 v_ned = (target - tel.position_ned) / remaining
-                yaw_rate = _wrap(target_yaw - tel.yaw_rad) / remaining
+                yaw_rate = wrap_pi(target_yaw - tel.yaw_rad) / remaining
                 c, s = math.cos(tel.yaw_rad), math.sin(tel.yaw_rad)
                 sp = Setpoint(c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], float(v_ned[2]), yaw_rate)
             verdict = self._check(sp, tel)
@@ -503,7 +503,3 @@ def decision_reason(sm: MissionStateMachine) -> str:
 def _sp_dict(sp: Setpoint) -> dict[str, float]:
     return {"forward_m_s": sp.forward_m_s, "right_m_s": sp.right_m_s, "down_m_s": sp.down_m_s,
             "yaw_rate_rad_s": sp.yaw_rate_rad_s}
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
