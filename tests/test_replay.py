@@ -3,34 +3,20 @@ a different policy is caught as a regression, bad input is one clear UserError."
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 from pathlib import Path
 
 import pytest
 
-from flightapp import mission_cli, replay
+from flightapp import replay
 from flightapp.errors import UserError
 from flightapp.mcap_read import read_messages
+from tests.missions import fly
 
 
 @pytest.fixture(scope="module")
 def oracle_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        mission_cli.main(
-            [
-                "land on the red truck",
-                "--lockstep",
-                "--policy",
-                "oracle",
-                "--log-dir",
-                str(tmp_path_factory.mktemp("logs")),
-                "--json",
-            ]
-        )
-    return Path(json.loads(out.getvalue().strip().splitlines()[-1])["log_path"])
+    return fly(tmp_path_factory.mktemp("logs"))[1]
 
 
 def run_json(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, dict]:

@@ -4,38 +4,17 @@ one clear UserError."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import struct
 from pathlib import Path
 
 import pytest
 
-from flightapp import mission_cli, review
+from flightapp import review
 from flightapp.errors import UserError
 from flightapp.mcap_read import read_messages
 from sim.scenario import SCENARIO_DIR
-
-
-def fly(log_dir: Path, *extra: str) -> tuple[dict, Path]:
-    """Fly a real lockstep oracle mission; return its --json outcome and its log."""
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        mission_cli.main(
-            [
-                "land on the red truck",
-                "--lockstep",
-                "--policy",
-                "oracle",
-                "--log-dir",
-                str(log_dir),
-                "--json",
-                *extra,
-            ]
-        )
-    outcome = json.loads(out.getvalue().strip().splitlines()[-1])
-    return outcome, Path(outcome["log_path"])
+from tests.missions import fly
 
 
 @pytest.fixture(scope="module")
