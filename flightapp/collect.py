@@ -18,6 +18,8 @@ and shards `shard-NNNNN.npz` (numpy, no pickle) with, for N samples:
   heatmap                 float32 (N, 16, 8) target of the ground point under the expert's position
                                              h_g = 3 steps ahead, projected onto the stacked views
   target_visible          float32 (N,)      target pixels visible in either view
+  target_distance         float32 (N,)      horizontal distance to the target, m (inf: no target);
+                                             optional (older shards lack it)
   episode, step           int32 (N,)
 """
 
@@ -103,7 +105,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     prev = np.zeros(3, dtype=np.float32)
     vel = np.zeros(3)
     out: dict[str, list[Any]] = {k: [] for k in ("front", "down", "instruction", "state", "history", "action",
-                                                 "stop", "heatmap", "target_visible", "step")}
+                                                 "stop", "heatmap", "target_visible", "target_distance", "step")}
     for t in range(job.max_steps):
         label = expert.step(pos, yaw)
         speed = float(np.linalg.norm(vel[:2]))
@@ -135,6 +137,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         out["stop"].append(1.0 if label.stop else 0.0)
         out["heatmap"].append(heatmap_target(uv_f, uv_d))
         out["target_visible"].append(1.0 if visible else 0.0)
+        out["target_distance"].append(label.distance_m)
         out["step"].append(t)
         if label.stop:
             break
@@ -162,6 +165,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         "stop": np.array(out["stop"], dtype=np.float32),
         "heatmap": np.stack(out["heatmap"]).astype(np.float32),
         "target_visible": np.array(out["target_visible"], dtype=np.float32),
+        "target_distance": np.array(out["target_distance"], dtype=np.float32),
         "episode": np.full(n, job.index, dtype=np.int32),
         "step": np.array(out["step"], dtype=np.int32),
     }

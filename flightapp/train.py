@@ -26,12 +26,18 @@ from flightapp.errors import UserError
 
 
 class ShardDataset:
-    """All shards of a dataset directory in memory (JPEG bytes + arrays); decodes images per batch."""
+    """All shards of one or more dataset directories in memory (JPEG bytes + arrays); decodes per batch.
 
-    def __init__(self, directory: Path) -> None:
-        shards = sorted(Path(directory).glob("shard-*.npz"))
+    ``stop_radius_m`` > 0 widens the stop label to every sample within that horizontal distance of
+    the target (shards with ``target_distance``): the expert stops at 3 m, but a stop anywhere inside
+    the 20 m success radius succeeds, and one positive per episode is too sparse for a small model.
+    """
+
+    def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0) -> None:
+        dirs = [Path(d) for d in (directories if isinstance(directories, list) else [directories])]
+        shards = [s for d in dirs for s in sorted(d.glob("shard-*.npz"))]
         if not shards:
-            raise UserError(f"no shard-*.npz in {directory} (run flightapp collect first)")
+            raise UserError(f"no shard-*.npz in {', '.join(map(str, dirs))} (run flightapp collect first)")
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
@@ -42,7 +48,13 @@ class ShardDataset:
                     store.extend(data[off[i]:off[i + 1]].tobytes() for i in range(len(off) - 1))
                 for key in ("instruction", "state", "history", "action", "stop", "heatmap", "target_visible"):
                     arrays.setdefault(key, []).append(z[key])
+                n = len(z["stop"])
+                dist = z["target_distance"] if "target_distance" in z.files else np.full(n, np.inf, np.float32)
+                arrays.setdefault("target_distance", []).append(dist)
         self.arrays = {k: np.concatenate(v) for k, v in arrays.items()}
+        if stop_radius_m > 0:
+            near = self.arrays["target_distance"] <= stop_radius_m
+            self.arrays["stop"] = np.maximum(self.arrays["stop"], near.astype(np.float32))
         self.size = len(self._front)
 
     def __len__(self) -> int:
@@ -67,7 +79,7 @@ class ShardDataset:
 
 @dataclass
 class TrainArgs:
-    data: Path
+    data: Path | list[Path]
     out: Path
     preset: str = "tiny"
     routed: bool = True
@@ -81,6 +93,8 @@ class TrainArgs:
     resume: bool = False
     threads: int = 0
     stop_after: int | None = None  # steps this invocation; then save and exit (--resume continues)
+    init: Path | None = None  # fine-tune from this checkpoint's weights and config (e.g. after DAgger)
+    stop_radius_m: float = 0.0  # widen the stop label (ShardDataset)
 
 
 def _dist():  # type: ignore[no-untyped-def]
@@ -106,7 +120,7 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    data = ShardDataset(args.data)
+    data = ShardDataset(args.data, args.stop_radius_m)
     out = args.out
     state_path = out / "train_state.json"
     if args.resume and state_path.exists():
@@ -114,10 +128,14 @@ def train(args: TrainArgs) -> Path:
         model = load_checkpoint(out, verify_hash=False)
     else:
         state = {"stage": 1, "step": 0, "history": []}
-        if args.preset not in PRESETS:
+        if args.init is not None:
+            model = load_checkpoint(args.init)
+        elif args.preset not in PRESETS:
             raise UserError(f"unknown preset {args.preset!r} (choose from {', '.join(PRESETS)})")
-        model = FreqNavModel(PRESETS[args.preset](routed=args.routed))
-        # Stop labels are one per episode: weight them up by the imbalance so the head learns them.
+        else:
+            model = FreqNavModel(PRESETS[args.preset](routed=args.routed))
+        # Stop labels are rare (one per episode, more with --stop-radius): weight them up by the
+        # imbalance so the head learns them; predict() subtracts log(weight) again.
         pos = float(data.arrays["stop"].mean())
         model.config = model.config.replace(stop_pos_weight=float(min(50.0, (1 - pos) / max(pos, 1e-3))))
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -188,8 +206,9 @@ def _batch_indices(n: int, bs: int, seed: int, stage: int, step: int, rank: int,
 def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_checkpoint) -> None:  # type: ignore[no-untyped-def]
     from safetensors.torch import save_file
 
-    meta = {"trained_by": "flightapp train", "preset": args.preset, "routed": args.routed, "seed": args.seed,
-            "data": str(args.data), "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
+    meta = {"trained_by": "flightapp train", "preset": args.preset, "routed": model.config.routed, "seed": args.seed,
+            "data": ",".join(map(str, args.data)) if isinstance(args.data, list) else str(args.data),
+            "init": str(args.init) if args.init else None, "stop_radius_m": args.stop_radius_m, "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
@@ -228,7 +247,10 @@ def _bar(total: int, initial: int, desc: str, enabled: bool):  # type: ignore[no
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="flightapp train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", default="data/seen", help="dataset directory from flightapp collect")
+    p.add_argument("--data", nargs="+", default=["data/seen"], help="dataset directories from flightapp collect")
+    p.add_argument("--init", help="fine-tune from this checkpoint (its config, e.g. routed, is kept)")
+    p.add_argument("--stop-radius", type=float, default=0.0,
+                   help="also label stop within this horizontal distance of the target (m; 0 = expert's)")
     p.add_argument("--out", default="runs/freqnav-tiny", help="checkpoint directory")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--unrouted", action="store_true", help="the ablation: all 128 visual tokens")
@@ -245,8 +267,11 @@ def main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if a.batch_size < 1 or a.stage1_steps < 0 or a.stage2_steps < 0 or not math.isfinite(a.lr):
         raise UserError("bad training arguments")
-    args = TrainArgs(Path(a.data), Path(a.out), a.preset, not a.unrouted, a.stage1_steps, a.stage2_steps,
-                     a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume, a.threads, a.stop_after)
+    if not 0 <= a.stop_radius < 20:
+        raise UserError("--stop-radius must be in [0, 20) m (the success radius)")
+    args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
+                     a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
+                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

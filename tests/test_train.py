@@ -36,6 +36,29 @@ def test_collected_samples_are_labelled_consistently(dataset: Path) -> None:
     assert np.all(data.arrays["action"][:, 0] <= 6.0 + 1e-6)
 
 
+def test_stop_radius_widens_the_stop_label_to_the_samples_near_the_target(dataset: Path) -> None:
+    plain, wide = ShardDataset(dataset), ShardDataset([dataset], stop_radius_m=15.0)
+    dist = plain.arrays["target_distance"]
+    assert np.isfinite(dist).all() and (dist >= 0).all()
+    near = dist <= 15.0
+    assert np.array_equal(wide.arrays["stop"], np.maximum(plain.arrays["stop"], near))
+    # the expert stops only within 3 m, so its own labels are a subset of the widened ones
+    assert np.all(dist[plain.arrays["stop"] == 1] <= 3.0 + 1e-4)
+
+
+def test_fine_tuning_starts_from_the_init_checkpoint(dataset: Path, tmp_path: Path) -> None:
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, routed=False, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1))
+    before = load_file(str(base / "model.safetensors"))
+    tuned = tmp_path / "tuned"
+    train(TrainArgs([dataset, dataset], tuned, stage1_steps=0, stage2_steps=1, batch_size=4, threads=1, init=base))
+    after = load_file(str(tuned / "model.safetensors"))
+    assert not load_checkpoint(tuned).config.routed  # the init's config is kept
+    # stage 2 trains only the action head: perception weights are the init's, the head moved
+    assert np.array_equal(before["backbone.encoder.layers.0.linear1.weight"], after["backbone.encoder.layers.0.linear1.weight"])
+    assert any(not np.array_equal(before[k], after[k]) for k in before if k.startswith("action_head."))
+
+
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
                     resume=resume, threads=1, stop_after=stop_after))
