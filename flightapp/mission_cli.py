@@ -35,7 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", metavar="FILE", help="SITL world (JSON/TOML); default: the red-truck scenario")
     p.add_argument("--mission", metavar="FILE", help="mission spec TOML (envelope, timeouts, thresholds)")
     p.add_argument("--policy", default="baseline",
-                   help="freqnav, freqnav-unrouted, baseline (default), oracle (tests only), random, fixed")
+                   help="freqnav, freqnav-unrouted, baseline (default), oracle (tests only), random, fixed, "
+                        "or ws://HOST:PORT for a `flightapp serve` policy server")
+    p.add_argument("--policy-token", metavar="T",
+                   help="shared token for a remote policy server (default $FLIGHTAPP_POLICY_TOKEN)")
     p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the one shipped in the package)")
     p.add_argument("--log-dir", default="logs", help="where the MCAP goes (default logs/)")
     p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
@@ -73,7 +76,10 @@ def main(argv: list[str]) -> int:
         raise UserError("--speed must be > 0")
     from flightapp.policies import make_policy
 
-    policy = make_policy(args.policy, scenario, checkpoint=args.checkpoint)
+    if args.policy.startswith(REMOTE_SCHEMES):
+        policy = _remote_policy(args, spec)
+    else:
+        policy = make_policy(args.policy, scenario, checkpoint=args.checkpoint)
     log = _open_log(args.log_dir, spec.instruction)
     try:
         result, target, log_path = asyncio.run(_fly(args, spec, scenario, policy, log))
@@ -81,7 +87,34 @@ def main(argv: list[str]) -> int:
         log.json("/mission/outcome", out)
     finally:
         log.close()
+        if hasattr(policy, "close"):
+            policy.close()
     return _report(args, out)
+
+
+REMOTE_SCHEMES = ("ws://", "wss://")
+
+
+def _remote_policy(args: argparse.Namespace, spec: MissionSpec):  # type: ignore[no-untyped-def]
+    """A connected client of `flightapp serve` (handshake checked before anything flies)."""
+    import os
+
+    from flightapp.remote_policy import RemotePolicy
+
+    expect = None
+    if args.checkpoint:
+        from flightapp.freqnav.checkpoint import CheckpointError, read_meta
+
+        try:
+            expect = str(read_meta(Path(args.checkpoint)).get("sha256", "")) or None
+        except CheckpointError as e:
+            raise UserError(str(e)) from None
+    token = args.policy_token or os.environ.get("FLIGHTAPP_POLICY_TOKEN")
+    # The client gives up a little before the runner's own deadline, so the next step can ask afresh.
+    policy = RemotePolicy(args.policy, token=token, timeout_s=0.9 * spec.timeouts.policy_deadline_s,
+                          expect_sha256=expect)
+    policy.connect()
+    return policy
 
 
 def _spec(args: argparse.Namespace) -> MissionSpec:

@@ -58,6 +58,11 @@ class PolicyResult:
         return PolicyOutput(self.waypoint, float(self.stop_prob), bool(self.grounded), self.confidence)
 
 
+class PolicyUnavailable(Exception):
+    """The policy cannot answer this time (a remote server timed out or is unreachable). The runner
+    treats it as a missed deadline: hover, ask again, and yield if it lasts too long."""
+
+
 class Policy(Protocol):
     name: str
 

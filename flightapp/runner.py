@@ -20,7 +20,7 @@ import pymap3d
 from flightapp import envelope
 from flightapp.cameras import CameraSource
 from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
-from flightapp.policy import Observation, Policy, PolicyResult
+from flightapp.policy import Observation, Policy, PolicyResult, PolicyUnavailable
 from flightapp.vehicle import Telemetry, Vehicle, VehicleError
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
 from mission.spec import MissionSpec, direction_prior, wrap_pi
@@ -214,6 +214,9 @@ class MissionRunner:
         if self.clock.lockstep:
             try:
                 result = self.policy.predict(obs)
+            except PolicyUnavailable as e:
+                self._event(f"policy unavailable: {e}", "WARN")
+                result = None
             except Exception as e:  # a crashing policy must not crash the flight: hover and ask again
                 self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")
                 result = None
@@ -225,6 +228,9 @@ class MissionRunner:
                 try:
                     result = await asyncio.wait_for(asyncio.shield(self._pending), deadline)
                 except TimeoutError:
+                    result = None
+                except PolicyUnavailable as e:
+                    self._event(f"policy unavailable: {e}", "WARN")
                     result = None
                 except Exception as e:  # a crashing policy must not crash the flight
                     self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")

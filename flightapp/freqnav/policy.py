@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,14 @@ def _view(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img[..., :3])
 
 
+@dataclass
+class Episode:
+    """One vehicle's episode state: its instruction and the previous action (the history input)."""
+
+    instruction: str
+    prev: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.float32))
+
+
 class FreqNavPolicy:
     """Runs FreqNavModel.predict under inference_mode; keeps the previous action for h_t."""
 
@@ -50,8 +59,7 @@ class FreqNavPolicy:
         if model.device.type == "cpu":
             # intra-op threads beyond the physical cores only add contention with the runner's own threads
             torch.set_num_threads(threads or max(1, min(4, os.cpu_count() or 1)))
-        self._instruction = ""
-        self._prev = np.zeros(3, dtype=np.float32)
+        self._episode = Episode("")
         self._gen = torch.Generator(device=model.device)
         self.reset("")
 
@@ -61,48 +69,63 @@ class FreqNavPolicy:
 
         return cls(load_checkpoint(path, device=device), **kwargs)
 
+    def warm(self, instruction: str) -> None:
+        """Run the model once for this instruction, so the first real answer meets its deadline."""
+        if instruction in self._warm:
+            return
+        # The first call loads the text encoder, encodes the instruction and initialises torch's
+        # kernels (seconds on a CPU): do it before the flight, not at its first deadline.
+        blank = np.zeros((224, 224, 3), dtype=np.uint8)
+        batch = {"front": blank[None], "down": blank[None], "instruction": [instruction],
+                 "state": np.zeros((1, 6), np.float32), "history": np.zeros((1, 7), np.float32)}
+        with torch.inference_mode():
+            self.model.predict(batch)
+        self._warm.add(instruction)
+
     def reset(self, instruction: str) -> None:
-        self._instruction = instruction
-        if instruction not in self._warm:
-            # Warm up before the flight, not at its first deadline: the first call loads the text
-            # encoder, encodes the instruction and initialises torch's kernels (seconds on a CPU).
-            blank = np.zeros((224, 224, 3), dtype=np.uint8)
-            batch = {"front": blank[None], "down": blank[None], "instruction": [instruction],
-                     "state": np.zeros((1, 6), np.float32), "history": np.zeros((1, 7), np.float32)}
-            with torch.inference_mode():
-                self.model.predict(batch)
-            self._warm.add(instruction)
-        self._prev[:] = 0.0
+        self.warm(instruction)
+        self._episode = Episode(instruction)
         self._gen.manual_seed(self.seed)  # same noise sequence every episode: reproducible flights
 
     def predict(self, obs: Observation) -> PolicyResult:
+        return self.predict_batch([(obs, self._episode)])[0]
+
+    def predict_batch(self, items: list[tuple[Observation, Episode]]) -> list[PolicyResult]:
+        """One forward pass for several vehicles' observations (a policy server batches requests);
+        each Episode carries that vehicle's previous action for the history input."""
         t0 = time.perf_counter()
         batch = {
-            "front": _view(obs.front)[None], "down": _view(obs.down)[None],
-            "instruction": [obs.instruction or self._instruction],
-            "state": obs.state_vector()[None], "history": history_vector(obs.prior, self._prev)[None],
+            "front": np.stack([_view(o.front) for o, _ in items]),
+            "down": np.stack([_view(o.down) for o, _ in items]),
+            "instruction": [o.instruction or ep.instruction for o, ep in items],
+            "state": np.stack([o.state_vector() for o, _ in items]),
+            "history": np.stack([history_vector(o.prior, ep.prev) for o, ep in items]),
         }
         with torch.inference_mode():
             pred = self.model.predict(batch, generator=self._gen)
-        a = pred.actions[0, 0].double().cpu().numpy()
         cfg = self.model.config
-        # float32 denormalisation can overshoot a bound by an ulp; the envelope expects the exact range
-        a = np.clip(a, [cfg.dx_range[0], cfg.dz_range[0], cfg.dyaw_range[0]],
-                    [cfg.dx_range[1], cfg.dz_range[1], cfg.dyaw_range[1]])
-        self._prev = self.model.normalizer.normalize(pred.actions[0, 0].float()).cpu().numpy().astype(np.float32)
-        heat = pred.heatmap[0].float().cpu().numpy()
-        peak = float(heat.max())
-        row, col = np.unravel_index(int(heat.argmax()), heat.shape)
-        g_prob = float(pred.grounded_prob[0])
-        score = g_prob if self.model.config.grounded_source == "head" else peak
-        bank = int(pred.bank[0])
-        info = {"bank_name": BANK_NAMES[bank] if bank >= 0 else "unrouted", "grounded_prob": g_prob,
-                "heatmap_peak": peak, "heatmap_peak_cell": (int(row), int(col)),
-                "heatmap_peak_view": "front" if row < heat.shape[0] // 2 else "down",
-                "latency_s": time.perf_counter() - t0}
-        return PolicyResult(Waypoint(float(a[0]), float(a[1]), float(a[2])), float(pred.stop_prob[0]),
-                            bool(score > self.threshold), confidence=score, bank=bank if bank >= 0 else None,
-                            heatmap=heat, info=info)
+        lo = [cfg.dx_range[0], cfg.dz_range[0], cfg.dyaw_range[0]]
+        hi = [cfg.dx_range[1], cfg.dz_range[1], cfg.dyaw_range[1]]
+        latency = time.perf_counter() - t0
+        out = []
+        for i, (_, ep) in enumerate(items):
+            # float32 denormalisation can overshoot a bound by an ulp; the envelope expects the exact range
+            a = np.clip(pred.actions[i, 0].double().cpu().numpy(), lo, hi)
+            ep.prev = self.model.normalizer.normalize(pred.actions[i, 0].float()).cpu().numpy().astype(np.float32)
+            heat = pred.heatmap[i].float().cpu().numpy()
+            peak = float(heat.max())
+            row, col = np.unravel_index(int(heat.argmax()), heat.shape)
+            g_prob = float(pred.grounded_prob[i])
+            score = g_prob if cfg.grounded_source == "head" else peak
+            bank = int(pred.bank[i])
+            info = {"bank_name": BANK_NAMES[bank] if bank >= 0 else "unrouted", "grounded_prob": g_prob,
+                    "heatmap_peak": peak, "heatmap_peak_cell": (int(row), int(col)),
+                    "heatmap_peak_view": "front" if row < heat.shape[0] // 2 else "down",
+                    "latency_s": latency, "batch_size": len(items)}
+            out.append(PolicyResult(Waypoint(float(a[0]), float(a[1]), float(a[2])), float(pred.stop_prob[i]),
+                                    bool(score > self.threshold), confidence=score,
+                                    bank=bank if bank >= 0 else None, heatmap=heat, info=info))
+        return out
 
 
 def load_policy(path: str | Path, name: str = "freqnav", device: str = "cpu") -> FreqNavPolicy:
