@@ -1,4 +1,4 @@
-"""`flightapp bench camera|policy [--json FILE]`: speed goals, measured side by side in one run."""
+"""`flightapp bench camera|policy|remote [--json FILE]`: speed goals, measured side by side in one run."""
 
 from __future__ import annotations
 
@@ -11,11 +11,14 @@ from flightapp.errors import UserError
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="flightapp bench", description=__doc__)
-    p.add_argument("what", choices=["camera", "policy"], help="which benchmark")
+    p.add_argument("what", choices=["camera", "policy", "remote"], help="which benchmark")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--frames", type=int, default=400, help="camera: frames per view")
-    p.add_argument("--steps", type=int, default=20, help="policy: timed steps per configuration")
+    p.add_argument("--steps", type=int, default=20, help="policy/remote: timed steps per configuration")
+    p.add_argument("--vehicles", type=int, default=4, help="remote: concurrent vehicles for the throughput run")
     args = p.parse_args(argv)
+    if args.steps < 1 or args.vehicles < 1:
+        raise UserError("--steps and --vehicles must be >= 1")
     if args.what == "camera":
         from sim.camera_bench import bench_camera
 
@@ -23,6 +26,10 @@ def main(argv: list[str]) -> int:
         print(f"camera stub, 224x224, one core: front {res['front_fps']:.0f} fps, down {res['down_fps']:.0f} fps, "
               f"both {res['both_fps']:.0f} pairs/s (goal >= 200 fps per camera: "
               f"{'met' if min(res['front_fps'], res['down_fps']) >= 200 else 'NOT met'})")
+    elif args.what == "remote":
+        from flightapp.remote_bench import bench_remote
+
+        res = bench_remote(steps=args.steps, vehicles=args.vehicles)
     else:
         try:
             from flightapp.freqnav.bench import bench_policy

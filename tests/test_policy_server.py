@@ -287,3 +287,43 @@ def test_reconnects_with_backoff_when_the_server_returns() -> None:
         p._next_try = 0.0
         with pytest.raises(PolicyUnavailable, match="another model"):
             p.predict(obs(4))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--host", "0.0.0.0"], "needs a shared token"),
+    (["--checkpoint", "/nonexistent/ckpt"], "no such directory"),
+    (["--policy", "oracle"], "cannot be served"),
+    (["--port", "70000"], "not a port"),
+])
+def test_serve_bad_input_is_one_line_and_exit_2(args: list[str], message: str) -> None:
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "flightapp.cli", "serve", *args], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_mission_refuses_to_fly_without_a_reachable_server(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--lockstep",
+                           "--policy", "ws://127.0.0.1:1", "--log-dir", str(tmp_path)], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and "cannot reach the policy server" in proc.stderr, proc.stderr
+    assert not list(tmp_path.glob("*.mcap"))  # nothing flew, nothing was logged
+
+
+def test_bench_remote_measures_both_paths(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "bench.json"
+    proc = subprocess.run([sys.executable, "-m", "flightapp.cli", "bench", "remote", "--steps", "3", "--vehicles", "2",
+                           "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["local_p50_ms"] > 0 and res["remote_p50_ms"] > res["server_infer_p50_ms"] > 0
+    assert res["transport_p50_ms"] > 0 and res["throughput_2_vehicles_rps"] > 0 and res["mean_batch_size"] >= 1
