@@ -1,7 +1,8 @@
 """Scenarios: a world recipe, a start pose, an instruction, and their JSON / TOML files.
 
 A scenario file is a flat table whose keys are the Scenario fields; `start`, `home` and
-`rough_target` are sub-tables, `extra_distractors` a list of [category, colour] pairs.
+`rough_target` are sub-tables, `extra_distractors` a list of [category, colour] pairs, `faults` a
+list of fault tables (sim/faults.py; an empty table `{}` also means none).
 Angles in files are degrees (bearing and yaw clockwise from north). Omitted optional keys
 take their defaults; unknown keys are rejected (they are usually typos).
 """
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from sim.faults import Fault, FaultError, parse_faults
 from sim.world import (
     CATEGORIES,
     COLOUR_NAMES,
@@ -111,7 +113,7 @@ class Scenario:
     home: Home = field(default_factory=Home)
     rough_target: RoughTarget | None = None
     extra_distractors: tuple[tuple[str, str], ...] = ()
-    faults: dict[str, Any] = field(default_factory=dict)
+    faults: tuple[Fault, ...] = ()  # scheduled in the sim; a list of tables is parsed on construction
     max_steps: int = 300
     split: str = "custom"
 
@@ -156,7 +158,7 @@ class Scenario:
             elif f.name == "extra_distractors":
                 value = [list(pair) for pair in value]
             elif f.name == "faults":
-                value = dict(value)
+                value = [fault.to_dict() for fault in value]
             out[f.name] = value
         return out
 
@@ -253,7 +255,11 @@ def _validate(s: Scenario) -> None:
     present = s.target_present
     need(isinstance(present, bool), f"target_present must be true or false, got {present!r}")
     need(_is_int(s.max_steps) and s.max_steps > 0, "max_steps must be an integer > 0")
-    need(isinstance(s.faults, dict), "faults must be a table")
+    try:
+        # Normalised here so Scenario(faults=[{...}]) and a loaded file give the same typed tuple.
+        s.faults = parse_faults(s.faults)
+    except FaultError as exc:
+        raise ScenarioError(str(exc)) from None
     need(isinstance(s.split, str), "split must be a string")
     for pair in s.extra_distractors:
         need(

@@ -56,7 +56,8 @@ def _rich_scenario() -> Scenario:
         start=StartPose(1.5, -2.0, 90.0),
         rough_target=RoughTarget(150.0, -160.0, 80.0),
         extra_distractors=(("car", "blue"),),
-        faults={"wind": {"speed_mps": 5.0, "dir_deg": 270.0}},
+        faults=[{"kind": "wind", "at_s": 20.0, "east_mps": 5.0, "turbulence": 1.0},
+                {"kind": "motor", "at_s": 30.0, "duration_s": 5.0, "index": 2, "health": 0.6}],
         max_steps=222,
     )
 
