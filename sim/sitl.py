@@ -61,17 +61,18 @@ class SitlPorts:
 
 
 def scenario_vehicle_kwargs(scenario: Scenario) -> dict[str, Any]:
-    """A scenario's home and start pose as SimVehicle keyword arguments."""
+    """A scenario's home, start pose and faults as SimVehicle keyword arguments."""
     home, start = scenario.home, scenario.start
     return {
         "home": GeoPoint(home.lat_deg, home.lon_deg, home.alt_m),
         "start_ned": (float(start.north_m), float(start.east_m), 0.0),
         "start_yaw_rad": float(start.yaw_rad),
+        "faults": scenario.faults,
     }
 
 
 def build_vehicle(config: SitlConfig) -> SimVehicle:
-    """The vehicle at the scenario's start pose (the default scenario's without one)."""
+    """The vehicle at the scenario's start pose, with its faults (the default scenario's without one)."""
     scenario = load_scenario(config.scenario) if config.scenario is not None else default_scenario()
     return SimVehicle(seed=config.seed, **scenario_vehicle_kwargs(scenario))
 
@@ -94,6 +95,7 @@ def run_sitl(
         # Loopback-only unless the client is elsewhere: a test SITL should not be reachable from outside.
         bind=("127.0.0.1" if config.mavlink_host.startswith("127.") else "0.0.0.0", config.bind_port),
         extra_targets=extra,
+        fault_seed=config.seed,
     )
     try:
         control = ControlPort(vehicle, port=config.control_port)
@@ -197,7 +199,7 @@ class SitlThread:
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="flightapp sim", description="Run the simulated PX4-like vehicle (SITL).")
-    p.add_argument("--scenario", type=Path, default=None, help="scenario file (start pose, home)")
+    p.add_argument("--scenario", type=Path, default=None, help="scenario file (start pose, home, faults)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time multiplier (default 1)")
     p.add_argument("--host", default="127.0.0.1", help="host MAVSDK listens on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=14540, help="UDP port MAVSDK listens on (default 14540)")

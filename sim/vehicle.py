@@ -10,7 +10,9 @@ auto-disarm, RTL, and a simulated RC pilot whose mode switch always wins.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import pymap3d
@@ -24,6 +26,7 @@ from sim.controller import (
     limit_velocity,
 )
 from sim.dynamics import Environment, QuadDynamics, QuadParams
+from sim.faults import PILOT_SWITCH_MODES, Fault, FaultEvent, FaultSchedule, LinkState, parse_fault
 from sim.rotations import quat_from_euler, wrap_pi
 from sim.state import BatteryState, CommandResult, FlightMode, GeoPoint, StatusText, VehicleState
 
@@ -51,7 +54,7 @@ DEFAULT_PARAMS: dict[str, float] = {
     "MAV_SYS_ID": 1.0,
 }
 
-PILOT_MODES = (FlightMode.POSCTL, FlightMode.HOLD, FlightMode.ALTCTL, FlightMode.LAND, FlightMode.RTL)
+PILOT_MODES = tuple(FlightMode[name] for name in PILOT_SWITCH_MODES)  # POSCTL, HOLD, ALTCTL, LAND, RTL
 
 
 @dataclass
@@ -87,7 +90,9 @@ class SimVehicle:
         seed: int = 0,
         start_ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
         start_yaw_rad: float = 0.0,
+        faults: Iterable[Fault] = (),
     ) -> None:
+        """`faults` are scheduled on the sim-time line (sim/faults.py); see also `inject_fault`."""
         self.config = config or SimConfig()
         c = self.config
         self.origin = home  # the local NED frame's origin (EKF origin); the world is laid out in it
@@ -124,6 +129,8 @@ class SimVehicle:
         self._estimate_pos = np.array(start_ned, dtype=float)
         self._estimate_vel = np.zeros(3)
         self._truth_cache: tuple[int, np.ndarray] | None = None
+        self.faults = FaultSchedule(faults)
+        self.fault_events: list[FaultEvent] = []  # every fault start/end so far, for logs and tests
         self.pose_snapshot: tuple[np.ndarray, np.ndarray, float] = (np.zeros(3), np.array([1.0, 0, 0, 0]), 0.0)
         self._publish_pose()
 
@@ -136,6 +143,8 @@ class SimVehicle:
         """Advance n physics steps (the outer loops run every physics_hz/control_hz steps)."""
         for _ in range(n):
             if self._step_count % self._outer_every == 0:
+                if self.faults:
+                    self._apply_faults()
                 self._outer_loop(self._outer_every * self.dt)
             self._inner_loop()
             self._step_count += 1
@@ -251,6 +260,43 @@ class SimVehicle:
         self._offboard = _OffboardSetpoint(self.time_s, True, _finite3(vx, vy, vz), yaw_rate_rad_s=rate)
 
     # -- fault injection --------------------------------------------------------------------
+    def inject_fault(self, fault: Fault | Mapping[str, Any]) -> Fault:
+        """Schedule a fault (a Fault or its table form) with at_s counted from now; returns it with
+        absolute times. Raises FaultError for a bad table. A fault due now takes effect at once."""
+        f = parse_fault(fault)
+        f = replace(f, at_s=self.time_s + f.at_s)
+        self.faults.add(f)
+        self._apply_faults()
+        return f
+
+    def clear_faults(self) -> int:
+        """Drop every scheduled and active fault, restoring the knobs they held; returns how many."""
+        count = len(self.faults)
+        self._record_fault_events(self.faults.clear(self.time_s))
+        self._apply_faults()
+        return count
+
+    def camera_fault(self) -> str | None:
+        """What the camera stub should do now: None, "freeze" or "black"."""
+        return self.faults.camera_state(self.time_s)
+
+    def link_state(self) -> LinkState:
+        """What the MAVLink link suffers now (down, latency_s, loss)."""
+        return self.faults.link_state(self.time_s)
+
+    def _apply_faults(self) -> None:
+        self._record_fault_events(self.faults.apply(self, self.time_s))
+
+    def _record_fault_events(self, events: list[FaultEvent]) -> None:
+        for ev in events:
+            self.fault_events.append(ev)
+            # STATUSTEXT, so a ground station or the app's log sees every fault come and go.
+            self._announce(SEV_WARNING if ev.phase == "start" else SEV_NOTICE, ev.text)
+
+    @property
+    def environment(self) -> Environment:
+        return self.dynamics.environment
+
     def set_environment(self, env: Environment) -> None:
         self.dynamics.set_environment(env)
 
@@ -259,6 +305,10 @@ class SimVehicle:
 
     def set_gps_glitch(self, offset_ned: tuple[float, float, float]) -> None:
         self._gps_offset = np.array(offset_ned, dtype=float)
+
+    def set_battery_remaining(self, fraction: float) -> None:
+        """Battery sag: the pack's charge drops to `fraction`; the battery failsafes react next tick."""
+        self.battery.force_remaining(fraction)
 
     # -- outputs ----------------------------------------------------------------------------
     def drain_status_texts(self) -> list[StatusText]:
