@@ -3,8 +3,15 @@
 Requests, one JSON object a line; every reply is one JSON line with "ok" (and "error" when not ok):
 
     {"cmd": "ping"}                          -> {"ok": true, "pong": true, "time_s": ...}
-    {"cmd": "state"}                         -> {"ok": true, "time_s": ..., "position_ned": [...], ...}
+    {"cmd": "state"}                         -> {"ok": true, "time_s": ..., "position_ned": [...], ...,
+                                                 "camera_fault": null|"freeze"|"black", "faults_active": [...]}
     {"cmd": "pilot_mode", "mode": "POSCTL"}  -> vehicle.pilot_switch(FlightMode.POSCTL)
+    {"cmd": "fault", "fault": {"kind": "motor", "index": 2, "health": 0.5, "duration_s": 10}}
+                                             -> schedules it, at_s counted from now (default 0):
+                                                {"ok": true, "fault": {... absolute at_s ...}, "time_s": ...}
+    {"cmd": "clear_faults"}                  -> {"ok": true, "cleared": N}: every fault gone, knobs restored
+    {"cmd": "faults"}                        -> {"ok": true, "scheduled": [...], "active": [...],
+                                                 "events": [...]} (the last 100 fault starts and ends)
 
 The server is poll-driven (selectors, no threads) so the single sim thread keeps owning the vehicle.
 """
@@ -19,6 +26,7 @@ import socket
 from dataclasses import dataclass, field
 from typing import Any
 
+from sim.faults import FaultError
 from sim.state import CommandResult, FlightMode, VehicleState
 
 log = logging.getLogger(__name__)
@@ -26,12 +34,16 @@ log = logging.getLogger(__name__)
 DEFAULT_PORT = 14600
 MAX_LINE_BYTES = 64 * 1024
 MAX_CLIENTS = 16
+COMMANDS = ["ping", "state", "pilot_mode", "fault", "clear_faults", "faults"]
 
 
 def vehicle_to_dict(vehicle: Any) -> dict[str, Any]:
-    """The `state` reply: VehicleState plus what only the sim knows (last offboard setpoint time)."""
+    """The `state` reply: VehicleState plus what only the sim knows (last offboard setpoint time,
+    the camera fault the app's camera stub should render, the faults in effect)."""
     d = state_to_dict(vehicle.state())
     d["last_offboard_setpoint_s"] = vehicle.last_offboard_setpoint_s
+    d["camera_fault"] = vehicle.camera_fault()
+    d["faults_active"] = [f.to_dict() for f in vehicle.faults.active(vehicle.time_s)]
     return d
 
 
@@ -198,7 +210,28 @@ class ControlPort:
             if result != CommandResult.ACCEPTED:
                 reply["error"] = f"pilot switch to {name.upper()} {result.name}"
             return reply
-        return {"ok": False, "error": f"unknown cmd {cmd!r}; one of ['ping', 'state', 'pilot_mode']"}
+        if cmd == "fault":
+            table = req.get("fault")
+            if not isinstance(table, dict):
+                return {"ok": False, "error": "fault must be a fault table, e.g. {\"kind\": \"gps_loss\"}"}
+            try:
+                fault = self.vehicle.inject_fault(table)
+            except FaultError as exc:
+                return {"ok": False, "error": str(exc)}
+            return {"ok": True, "fault": fault.to_dict(), "time_s": float(self.vehicle.time_s)}
+        if cmd == "clear_faults":
+            return {"ok": True, "cleared": self.vehicle.clear_faults(), "time_s": float(self.vehicle.time_s)}
+        if cmd == "faults":
+            t = self.vehicle.time_s
+            return {
+                "ok": True,
+                "time_s": float(t),
+                "scheduled": [f.to_dict() for f in self.vehicle.faults.faults],
+                "active": [f.to_dict() for f in self.vehicle.faults.active(t)],
+                "events": [{"time_s": e.time_s, "phase": e.phase, "text": e.text}
+                           for e in self.vehicle.fault_events[-100:]],
+            }
+        return {"ok": False, "error": f"unknown cmd {cmd!r}; one of {COMMANDS}"}
 
 
 class ControlClient:

@@ -4,12 +4,19 @@ PX4 SITL binds a local UDP port (18570 for instance 0) and sends to 127.0.0.1:14
 client listens with ``udpin://0.0.0.0:14540``. Like PX4 we also answer whoever sends us packets, so a
 second ground station (QGC on 14550) can join. Everything is driven by `MavlinkEndpoint.poll`, called
 from the single sim thread that owns the vehicle; nothing here blocks or spawns threads.
+
+Link faults (sim/faults.py) act here, on whole datagrams in both directions: while the vehicle's
+fault schedule says the link is down nothing gets through; latency holds datagrams back for that
+many sim seconds; loss drops each one with that probability (a seeded RNG, so lockstep runs repeat).
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import math
+import random
 import socket
 import struct
 import time
@@ -20,6 +27,7 @@ from typing import Any
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim.faults import LinkState
 from sim.state import CommandResult, FlightMode, VehicleState
 
 log = logging.getLogger(__name__)
@@ -117,6 +125,7 @@ DEFAULT_RATES_HZ: dict[int, float] = {
 PEER_TIMEOUT_S = 10.0  # wall seconds after which a peer that went quiet stops getting our stream
 MAX_PEERS = 8
 MAX_DATAGRAMS_PER_POLL = 256
+LINK_OK = LinkState(down=False, latency_s=0.0, loss=0.0)
 
 
 @dataclass
@@ -177,7 +186,9 @@ class MavlinkEndpoint:
         target: Address | None = ("127.0.0.1", 14540),
         bind: Address = ("127.0.0.1", 0),
         extra_targets: tuple[Address, ...] = (),
+        fault_seed: int = 0,
     ) -> None:
+        """`fault_seed` seeds the packet-loss RNG of link faults."""
         self.vehicle = vehicle
         self._targets: list[Address] = [t for t in (target, *extra_targets) if t is not None]
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -212,6 +223,13 @@ class MavlinkEndpoint:
         self._state: VehicleState | None = None
         self.rx_count = 0  # messages decoded, for diagnostics
         self.bad_count = 0  # undecodable bytes or messages that raised while handled
+        self.link_dropped = 0  # datagrams (either way) a link fault threw away
+        self._link = LINK_OK
+        self._loss_rng = random.Random(fault_seed)
+        # Datagrams held back by link latency: (due sim time, sequence, bytes, address) heaps.
+        self._delayed_in: list[tuple[float, int, bytes, Address]] = []
+        self._delayed_out: list[tuple[float, int, bytes, Address]] = []
+        self._delay_seq = itertools.count()
 
     # ------------------------------------------------------------------ public
 
@@ -235,7 +253,10 @@ class MavlinkEndpoint:
         """Handle every pending datagram, then send whatever is due at sim time `now_s`."""
         self._now_s = now_s
         self._state = None
+        faults = getattr(self.vehicle, "faults", None)
+        self._link = faults.link_state(now_s) if faults is not None else LINK_OK
         self._receive_all()
+        self._deliver_delayed_in()
         self._expire_peers()
         for text in self.vehicle.drain_status_texts():
             self._send_statustext(text.severity, text.text)
@@ -258,6 +279,7 @@ class MavlinkEndpoint:
             # Keep the phase but never burst to catch up after a stall.
             self._next_due[msg_id] = due + interval if due + interval > now_s else now_s + interval
             self._send(self._producers[msg_id](self._get_state(), now_s))
+        self._flush_delayed_out()
 
     # ------------------------------------------------------------------ I/O
 
@@ -278,11 +300,44 @@ class MavlinkEndpoint:
             log.exception("could not pack %s", type(msg).__name__)
             return
         for dest in (only_to,) if only_to is not None else self._destinations():
-            try:
-                self._sock.sendto(buf, dest)
-            except OSError:
-                # ICMP port unreachable, buffer full, ...: UDP is lossy anyway.
-                pass
+            if self._link_drops():
+                continue
+            if self._link.latency_s > 0:
+                due = self._now_s + self._link.latency_s
+                heapq.heappush(self._delayed_out, (due, next(self._delay_seq), buf, dest))
+                continue
+            self._sendto(buf, dest)
+
+    def _sendto(self, buf: bytes, dest: Address) -> None:
+        try:
+            self._sock.sendto(buf, dest)
+        except OSError:
+            # ICMP port unreachable, buffer full, ...: UDP is lossy anyway.
+            pass
+
+    def _link_drops(self) -> bool:
+        """Whether a link fault eats the datagram at hand (counted in link_dropped)."""
+        link = self._link
+        if link.down or (link.loss > 0 and self._loss_rng.random() < link.loss):
+            self.link_dropped += 1
+            return True
+        return False
+
+    def _flush_delayed_out(self) -> None:
+        while self._delayed_out and self._delayed_out[0][0] <= self._now_s:
+            _, _, buf, dest = heapq.heappop(self._delayed_out)
+            if self._link.down:  # the link went down while it was in flight
+                self.link_dropped += 1
+                continue
+            self._sendto(buf, dest)
+
+    def _deliver_delayed_in(self) -> None:
+        while self._delayed_in and self._delayed_in[0][0] <= self._now_s:
+            _, _, data, addr = heapq.heappop(self._delayed_in)
+            if self._link.down:
+                self.link_dropped += 1
+                continue
+            self._datagram(data, addr)
 
     def _receive_all(self) -> None:
         for _ in range(MAX_DATAGRAMS_PER_POLL):
@@ -294,32 +349,43 @@ class MavlinkEndpoint:
                 continue  # a peer went away; Linux reports it on the next recv
             except OSError:
                 return
-            peer = self._peers.get(addr)
-            if peer is None:
-                if len(self._peers) >= MAX_PEERS:
-                    oldest = min(self._peers, key=lambda a: self._peers[a].last_rx_wall)
-                    del self._peers[oldest]
-                parser = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
-                parser.robust_parsing = True
-                peer = self._peers[addr] = _Peer(time.monotonic(), parser)
-            peer.last_rx_wall = time.monotonic()
+            # Read even while the link is down: a lost packet must not turn up once it is back.
+            if self._link_drops():
+                continue
+            if self._link.latency_s > 0:
+                due = self._now_s + self._link.latency_s
+                heapq.heappush(self._delayed_in, (due, next(self._delay_seq), data, addr))
+                continue
+            self._datagram(data, addr)
+
+    def _datagram(self, data: bytes, addr: Address) -> None:
+        """One datagram that made it across the link: record the peer, decode and handle it."""
+        peer = self._peers.get(addr)
+        if peer is None:
+            if len(self._peers) >= MAX_PEERS:
+                oldest = min(self._peers, key=lambda a: self._peers[a].last_rx_wall)
+                del self._peers[oldest]
+            parser = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+            parser.robust_parsing = True
+            peer = self._peers[addr] = _Peer(time.monotonic(), parser)
+        peer.last_rx_wall = time.monotonic()
+        try:
+            msgs = peer.parser.parse_buffer(data) or []
+        except Exception:
+            self.bad_count += 1
+            peer.parser = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
+            peer.parser.robust_parsing = True
+            return
+        for msg in msgs:
+            if msg.get_type() == "BAD_DATA":
+                self.bad_count += 1
+                continue
+            self.rx_count += 1
             try:
-                msgs = peer.parser.parse_buffer(data) or []
+                self._handle(msg, addr)
             except Exception:
                 self.bad_count += 1
-                peer.parser = mavlink.MAVLink(None, srcSystem=SYSID, srcComponent=COMPID)
-                peer.parser.robust_parsing = True
-                continue
-            for msg in msgs:
-                if msg.get_type() == "BAD_DATA":
-                    self.bad_count += 1
-                    continue
-                self.rx_count += 1
-                try:
-                    self._handle(msg, addr)
-                except Exception:
-                    self.bad_count += 1
-                    log.exception("error handling %s from %s", msg.get_type(), addr)
+                log.exception("error handling %s from %s", msg.get_type(), addr)
 
     def _expire_peers(self) -> None:
         cutoff = time.monotonic() - PEER_TIMEOUT_S
