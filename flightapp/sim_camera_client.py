@@ -9,9 +9,13 @@ from flightapp.errors import UserError
 
 
 class SimPoseClient:
+    """The sim's true pose over its control port; `camera_fault()` answers from the same reply, so
+    `SimCameraSource(world, client.pose, client.camera_fault)` renders the sim's camera faults."""
+
     def __init__(self, port: int) -> None:
         from sim.control_port import ControlClient
 
+        self._camera_fault: str | None = None
         try:
             self._client = ControlClient(port)
             self._client.call({"cmd": "ping"})
@@ -20,4 +24,10 @@ class SimPoseClient:
 
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
         reply = self._client.call({"cmd": "state"})
+        fault = reply.get("camera_fault")
+        self._camera_fault = fault if fault in ("freeze", "black") else None
         return np.array(reply["position_ned"], dtype=float), np.array(reply["quaternion"], dtype=float)
+
+    def camera_fault(self) -> str | None:
+        """The camera fault ("freeze", "black" or None) in the last `pose()` reply."""
+        return self._camera_fault
