@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="control port of an external `flightapp sim` (camera pose), default 14600")
     p.add_argument("--connect-timeout", type=float, default=20.0, help="seconds to reach the vehicle")
     p.add_argument("--max-steps", type=int, help="override the horizon T_max in steps")
+    p.add_argument("--take-control", action="store_true",
+                   help="take control of a vehicle that is already flying (off by default: after a restart "
+                        "the app leaves an airborne vehicle to its pilot)")
     p.add_argument("--tui", action="store_true", help="watch the flight in a terminal dashboard")
     p.add_argument("--monitor-port", type=int, metavar="PORT",
                    help="serve the live state on 127.0.0.1:PORT for `flightapp monitor --port PORT`")
@@ -228,7 +231,8 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                     raise UserError("no camera: give --front-camera/--down-camera, or --scenario for a flightapp sim")
             vehicle = MavsdkVehicle(url)
         runner = MissionRunner(vehicle, camera, policy, spec, log, operator,
-                               RunnerConfig(connect_timeout_s=args.connect_timeout))
+                               RunnerConfig(connect_timeout_s=args.connect_timeout,
+                                            take_control_airborne=args.take_control))
         server = None
         try:
             if args.monitor_port is not None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pymap3d
@@ -79,6 +79,7 @@ class RunnerConfig:
     # Evaluation ends an episode when it is decided as a failure instead of flying the abort (RTL):
     # TravelUAV scores where the agent was when its episode ended, not where it was flown afterwards.
     fly_abort: bool = True
+    take_control_airborne: bool = False  # see StateMachineConfig: off unless the operator asks
 
 
 @dataclass
@@ -117,7 +118,8 @@ class MissionRunner:
         self.operator = operator or OperatorInbox()
         self.config = config or RunnerConfig()
         self.clock = vehicle.clock
-        self.sm = MissionStateMachine(spec.state_machine_config())
+        self.sm = MissionStateMachine(replace(spec.state_machine_config(),
+                                              take_control_airborne=self.config.take_control_airborne))
         self._expected_modes = _EXPECTED_MODES["none"]
         self._awaiting_modes: frozenset[str] | None = None
         self._offboard = False

@@ -87,6 +87,9 @@ class StateMachineConfig:
     land_hover_s: float = 1.0  # settle in a hover before the LAND command
     abort_hover_s: float = 3.0  # hover before the abort action
     abort_action: AbortAction = AbortAction.RTL
+    # A vehicle found already flying belongs to whoever flies it (e.g. the app was killed and
+    # restarted): the app takes control of it only when the operator explicitly asks.
+    take_control_airborne: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.stop_threshold < 1.0:
@@ -317,8 +320,10 @@ class MissionStateMachine:
         takeoff_done = v.in_air and v.altitude_m >= cfg.takeoff_altitude_m - cfg.takeoff_altitude_tolerance_m
 
         if ph is Phase.PREFLIGHT:
-            if takeoff_done:
-                self._enter(Phase.SEARCH, "already airborne")
+            if v.in_air and not cfg.take_control_airborne:
+                self._enter(Phase.TAKEOVER, "vehicle already airborne: not taking control")
+            elif takeoff_done:
+                self._enter(Phase.SEARCH, "already airborne: taking control as asked")
             else:
                 self._enter(Phase.TAKEOFF, "start")
         elif ph is Phase.TAKEOFF:

@@ -77,9 +77,12 @@ def test_preflight_takeoff_search():
     assert d.transitions[0].step == 2 and d.transitions[0].time_s == 2.0
 
 
-def test_already_airborne_skips_takeoff():
+def test_already_airborne_is_not_taken_over_unless_asked():
     d = Driver()(AIR)
-    assert d.phase is Phase.SEARCH and d.transitions[0].reason == "already airborne"
+    assert d.phase is Phase.TAKEOVER and d.command is Command.STOP_COMMANDING
+    assert d.transitions[0].reason == "vehicle already airborne: not taking control"
+    d = Driver(replace(CFG, take_control_airborne=True))(AIR)
+    assert d.phase is Phase.SEARCH and d.transitions[0].reason.startswith("already airborne: taking control")
 
 
 def test_takeoff_timeout_aborts():
