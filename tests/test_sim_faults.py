@@ -40,7 +40,7 @@ from sim.faults import (
 )
 from sim.mavlink_endpoint import MavlinkEndpoint
 from sim.scenario import ScenarioError, default_scenario, load_scenario, save_scenario, scenario_from_dict
-from sim.sitl import SitlConfig, build_vehicle
+from sim.sitl import SitlConfig, SitlThread, build_vehicle
 from sim.state import CommandResult, FlightMode
 from sim.vehicle import PILOT_MODES, SimVehicle
 
@@ -549,3 +549,28 @@ def test_control_port_fault_commands_and_the_external_camera_client() -> None:
             assert "clear_faults" in call({"cmd": "nope"})["error"]
     finally:
         port.close()
+
+
+def test_real_time_sitl_runs_the_scenario_faults_and_takes_new_ones(tmp_path: Path) -> None:
+    d = default_scenario().to_dict()
+    d["faults"] = [{"kind": "pilot_switch", "at_s": 0.5, "mode": "POSCTL"}, {"kind": "camera_black"}]
+    path = tmp_path / "faulty.json"
+    path.write_text(json.dumps(d))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:  # somewhere for telemetry to go
+        gcs.bind(("127.0.0.1", 0))
+        config = SitlConfig(scenario=path, speed=4.0, mavlink_port=gcs.getsockname()[1], bind_port=0,
+                            qgc_port=None, control_port=0)
+        with SitlThread(config) as sitl, ControlClient(sitl.ports.control) as ctrl:
+            st = ctrl.call({"cmd": "state"})
+            assert st["camera_fault"] == "black"
+            deadline = time.monotonic() + 10.0
+            while st["time_s"] < 0.6 and time.monotonic() < deadline:
+                time.sleep(0.02)
+                st = ctrl.call({"cmd": "state"})
+            assert st["time_s"] >= 0.6 and st["mode"] == "POSCTL"
+            r = ctrl.call({"cmd": "fault", "fault": {"kind": "gps_loss", "duration_s": 30}})
+            assert r["ok"] and r["fault"]["at_s"] >= 0.6
+            assert ctrl.call({"cmd": "state"})["gps_fix"] is False
+            texts = [e["text"] for e in ctrl.call({"cmd": "faults"})["events"]]
+            assert texts[0] == "Fault start: camera_black" and "Fault start: gps_loss for 30 s" in texts
+            assert "Fault: pilot_switch mode=POSCTL (accepted)" in texts
