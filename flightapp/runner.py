@@ -18,6 +18,7 @@ import numpy as np
 import pymap3d
 
 from flightapp import envelope
+from flightapp.camera_health import CameraHealth
 from flightapp.cameras import CameraSource
 from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from flightapp.policy import Observation, Policy, PolicyResult, PolicyUnavailable
@@ -121,6 +122,8 @@ class MissionRunner:
         self.sm = MissionStateMachine(replace(spec.state_machine_config(),
                                               take_control_airborne=self.config.take_control_airborne))
         self._expected_modes = _EXPECTED_MODES["none"]
+        self._camera_health = CameraHealth()
+        self._camera_fault: str | None = None
         self._awaiting_modes: frozenset[str] | None = None
         self._offboard = False
         self._commanding = True
@@ -151,7 +154,18 @@ class MissionRunner:
             obs, result = None, None
             if self.sm.phase in (Phase.SEARCH, Phase.REACH):
                 obs = self._observe(tel)
-                result = await self._ask_policy(obs)
+                fault = self._camera_health.check(obs.front, obs.down, obs.position_ned, obs.yaw_rad)
+                if fault != self._camera_fault:
+                    self._event(f"camera fault: {fault}" if fault else "camera fault cleared",
+                                "WARN" if fault else "INFO")
+                    self._camera_fault = fault
+                # Images that cannot be trusted are not shown to the policy: hover, as on a missed
+                # deadline, and yield to the operator if it lasts past policy_yield_s.
+                if fault is None:
+                    result = await self._ask_policy(obs)
+                else:
+                    self._log_json("/policy/output", {"step": obs.step, "policy": self.policy.name,
+                                                      "answered": False, "skipped": fault})
             decision = self._decide(tel, result)
             self._step += 1
             if self._finished(decision):
