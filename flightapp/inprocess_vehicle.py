@@ -10,7 +10,7 @@ import asyncio
 
 import numpy as np
 
-from flightapp.vehicle import Telemetry, VehicleError
+from flightapp.vehicle import Telemetry, VehicleError, severity_level
 from sim.state import CommandResult, FlightMode
 from sim.vehicle import SimVehicle
 
@@ -64,6 +64,9 @@ class InProcessVehicle:
             battery_remaining=s.battery.remaining,
             battery_voltage_v=s.battery.voltage_v,
         )
+
+    def status_texts(self) -> list[tuple[str, str]]:
+        return [(severity_level(st.severity), st.text) for st in self.sim.drain_status_texts()]
 
     async def arm(self) -> None:
         _check("arm", self.sim.arm())

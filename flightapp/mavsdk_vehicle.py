@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymap3d
 
-from flightapp.vehicle import Telemetry, VehicleError, WallClock
+from flightapp.vehicle import Telemetry, VehicleError, WallClock, severity_level
 from sim.state import GeoPoint
 
 # MAVSDK telemetry FlightMode names -> the PX4 names the app (and sim.state.FlightMode) uses.
@@ -67,6 +67,7 @@ class MavsdkVehicle:
         self.url = url
         self.clock = WallClock()
         self._latest = _Latest()
+        self._status: list[tuple[str, str]] = []
         self._tasks: list[asyncio.Task] = []
         self._mavsdk = None
         self._system = None
@@ -154,8 +155,14 @@ class MavsdkVehicle:
             (t.subscribe_in_air(), lambda a: setattr(latest, "in_air", bool(a))),
             (t.subscribe_flight_mode(), mode),
             (t.subscribe_battery(), battery),
+            # MAVSDK's StatusTextType counts up from DEBUG=0 to EMERGENCY=7: the reverse of MAV_SEVERITY.
+            (t.subscribe_status_text(), lambda st: self._status.append((severity_level(7 - int(st.type)), st.text))),
         ]
         self._tasks = [asyncio.ensure_future(follow(gen, fn)) for gen, fn in subs]
+
+    def status_texts(self) -> list[tuple[str, str]]:
+        out, self._status = self._status, []
+        return out
 
     def telemetry(self) -> Telemetry:
         lt = self._latest

@@ -204,7 +204,7 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
 
             sim = _sim_vehicle(scenario, args.seed, SimVehicle)
             vehicle = InProcessVehicle(sim)
-            camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
+            camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2], sim.camera_fault)
         else:
             from flightapp.mavsdk_vehicle import MavsdkVehicle
 
@@ -215,7 +215,8 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                 sitl = EmbeddedSitl(_scenario_file(args.scenario), args.speed, args.seed)
                 sitl.start()
                 url = sitl.url
-                camera = SimCameraSource(scenario.world(), SimPoseClient(sitl.control_port).pose)
+                pose_client = SimPoseClient(sitl.control_port)
+                camera = SimCameraSource(scenario.world(), pose_client.pose, pose_client.camera_fault)
             else:
                 url = args.connect
                 if args.front_camera or args.down_camera:
@@ -226,7 +227,7 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                     from flightapp.sim_camera_client import SimPoseClient
 
                     client = SimPoseClient(args.sim_control)
-                    camera = SimCameraSource(scenario.world(), client.pose)
+                    camera = SimCameraSource(scenario.world(), client.pose, client.camera_fault)
                 else:
                     raise UserError("no camera: give --front-camera/--down-camera, or --scenario for a flightapp sim")
             vehicle = MavsdkVehicle(url)

@@ -452,6 +452,10 @@ class MissionRunner:
                                              tel.home.lat_deg, tel.home.lon_deg, tel.home.alt_m))
 
     def _track(self, tel: Telemetry) -> None:
+        # Autopilot announcements (failsafes, injected faults) go into the log as they come.
+        for level, text in self.vehicle.status_texts():
+            self._event(f"vehicle: {text}", level)
+            self._log_json("/vehicle/status_text", {"level": level, "text": text})
         if not np.all(np.isfinite(tel.position_ned)):
             return
         self._trajectory.append(tel.position_ned.copy())

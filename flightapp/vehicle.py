@@ -72,6 +72,9 @@ class Vehicle(Protocol):
     def telemetry(self) -> Telemetry:
         """Latest telemetry (non-blocking)."""
 
+    def status_texts(self) -> list[tuple[str, str]]:
+        """(level, text) the autopilot announced (STATUSTEXT) since the last call: failsafes, faults."""
+
     async def arm(self) -> None: ...
 
     async def takeoff(self, altitude_m: float) -> None: ...
@@ -91,3 +94,8 @@ class Vehicle(Protocol):
     async def return_to_launch(self) -> None: ...
 
     async def close(self) -> None: ...
+
+
+def severity_level(mav_severity: int) -> str:
+    """MAV_SEVERITY (0 emergency .. 7 debug) as a log level."""
+    return "ERROR" if mav_severity <= 3 else "WARN" if mav_severity == 4 else "INFO"
