@@ -43,6 +43,7 @@ class EnvelopeLimits:
     lookahead_s: float = 1.0
     max_time_aloft_s: float = 900.0  # beyond: hard (the caller yields / lands)
     battery_reserve: float = 0.20  # fraction 0..1; below: hard
+    max_position_innovation_m: float = 8.0  # a position estimate jumping further: hard
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -58,6 +59,7 @@ class EnvelopeLimits:
             "geofence_radius_m",
             "lookahead_s",
             "max_time_aloft_s",
+            "max_position_innovation_m",
         )
         for name in positive:
             if getattr(self, name) <= 0:
@@ -144,6 +146,9 @@ class EnvelopeContext:
     time_aloft_s: float
     battery_fraction: float | None  # 0..1, None when the vehicle does not report it
     phase_allows_low_altitude: bool = False  # LAND / takeoff / explicitly allowed: floor waived
+    # Horizontal distance between this position estimate and where the previous one, carried on
+    # at its velocity, put the vehicle: a GPS glitch or an estimator reset shows as a jump.
+    position_innovation_m: float = 0.0
 
 
 class EnvelopeStatus(enum.Enum):
@@ -172,6 +177,8 @@ def _hard_reasons(sp: Setpoint, ctx: EnvelopeContext, limits: EnvelopeLimits) ->
         # Without a valid state no rule below can be verified, so nothing but a hover is safe.
         reasons.append("non-finite vehicle state")
         return reasons
+    if not ctx.position_innovation_m <= limits.max_position_innovation_m:
+        reasons.append(f"position estimate jumped {ctx.position_innovation_m:.1f} m")
     if ctx.battery_fraction is not None and not ctx.battery_fraction >= limits.battery_reserve:
         # `not >=` also catches a NaN battery reading.
         reasons.append(f"battery {ctx.battery_fraction:.0%} below reserve {limits.battery_reserve:.0%}")

@@ -123,6 +123,7 @@ class MissionRunner:
                                               take_control_airborne=self.config.take_control_airborne))
         self._expected_modes = _EXPECTED_MODES["none"]
         self._camera_health = CameraHealth()
+        self._prev_estimate: tuple[float, np.ndarray, np.ndarray] | None = None
         self._camera_fault: str | None = None
         self._awaiting_modes: frozenset[str] | None = None
         self._offboard = False
@@ -397,6 +398,18 @@ class MissionRunner:
                 return
             await self.clock.sleep(dt)
 
+    def _innovation(self, tel: Telemetry) -> float:
+        """How far the position estimate moved from where its previous value and velocity predicted."""
+        prev, self._prev_estimate = self._prev_estimate, (tel.time_s, tel.position_ned.copy(), tel.velocity_ned.copy())
+        if prev is None or not np.all(np.isfinite(tel.position_ned)):
+            return 0.0
+        t0, p0, v0 = prev
+        dt = max(0.0, tel.time_s - t0)
+        if dt > 2.0:  # too long since the last check to predict anything useful
+            return 0.0
+        predicted = p0 + 0.5 * (v0 + tel.velocity_ned) * dt
+        return float(np.hypot(*(tel.position_ned[:2] - predicted[:2])))
+
     def _check(self, sp: Setpoint, tel: Telemetry) -> EnvelopeVerdict:
         rel = self._from_home(tel)
         aloft = 0.0 if self._takeoff_s is None else self.clock.now() - self._takeoff_s
@@ -408,6 +421,7 @@ class MissionRunner:
             time_aloft_s=aloft,
             battery_fraction=None if math.isnan(tel.battery_remaining) else tel.battery_remaining,
             phase_allows_low_altitude=self.sm.phase in (Phase.LAND, Phase.TAKEOFF),
+            position_innovation_m=self._innovation(tel),
         )
         verdict = envelope.check(sp, ctx, self.spec.envelope)
         self.latest["setpoint"] = verdict

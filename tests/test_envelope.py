@@ -239,3 +239,16 @@ def test_sent_setpoint_always_within_limits(sp, c, lim):
 def test_any_non_finite_component_is_hard(vals, c):
     v = check(Setpoint(*vals), c, LIM)
     assert v.status is EnvelopeStatus.HARD_VIOLATION and v.setpoint_sent == Setpoint.hover()
+
+
+def test_a_jumping_position_estimate_is_a_hard_violation() -> None:
+    from dataclasses import replace as _replace
+
+    from flightapp.envelope import EnvelopeContext, EnvelopeLimits, Setpoint, check
+
+    ctx = EnvelopeContext((10.0, 0.0, -20.0), (0.0, 0.0, 0.0), 0.0, 20.0, 30.0, 0.9)
+    limits = EnvelopeLimits()
+    assert not check(Setpoint(2.0, 0.0, 0.0, 0.0), _replace(ctx, position_innovation_m=1.0), limits).hard
+    v = check(Setpoint(2.0, 0.0, 0.0, 0.0), _replace(ctx, position_innovation_m=25.0), limits)
+    assert v.hard and v.setpoint_sent == Setpoint.hover() and "jumped 25.0 m" in v.reasons[0]
+    assert check(Setpoint(2.0, 0.0, 0.0, 0.0), _replace(ctx, position_innovation_m=float("nan")), limits).hard
