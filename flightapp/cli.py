@@ -70,6 +70,12 @@ def _cmd_serve(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_faults(argv: list[str]) -> int:
+    from flightapp.fault_matrix import main
+
+    return main(argv)
+
+
 def _cmd_monitor(argv: list[str]) -> int:
     from flightapp.tui import monitor_main
 
@@ -82,6 +88,7 @@ COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "train": (_cmd_train, "train FreqNav (stage 1 perception, stage 2 DiT + stop), resumable, torchrun-able"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
     "serve": (_cmd_serve, "serve a policy to vehicles over the network (websockets + msgpack)"),
+    "faults": (_cmd_faults, "fault-injection matrix: one short mission per fault, expected vs observed"),
     "monitor": (_cmd_monitor, "terminal dashboard attached to a running mission (--monitor-port)"),
     "review": (_cmd_review, "post-flight summary and PX4-Flight-Review-style plot of an MCAP log"),
     "replay": (_cmd_replay, "re-run a policy on a log's observations and report where it differs"),

@@ -281,6 +281,18 @@ class FlightLog:
         """True once :meth:`close` has finalised the file."""
         return self._closed
 
+    def flush(self) -> None:
+        """Close the open chunk and hand it to the OS now: call after a safety event, so that what
+        led up to it survives even if the process dies or the disk fills the next moment."""
+        with self._locked() as writer:
+            if writer is None:
+                return
+            if hasattr(writer, "flush"):
+                writer.flush()
+            self._file.flush()
+            self._file_pos = self._file.tell()
+            self._chunk_opened = None
+
     @property
     def failed(self) -> str | None:
         """Description of the first write error, or None if all writes succeeded."""

@@ -253,9 +253,16 @@ class MissionRunner:
                     self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")
                     result = None
         latency = time.perf_counter() - t0
+        invalid = None if result is None else _invalid_answer(result)
+        if invalid is not None:
+            # Never executed, and it does not count as an answer: a policy that keeps producing
+            # garbage is as silent as one that produces nothing, and is yielded the same way.
+            self._event(f"policy answer rejected at step {obs.step}: {invalid}", "WARN")
+            result = None
         if result is None:
             self._deadline_misses += 1
-            self._event(f"policy missed its {deadline:.2f} s deadline at step {obs.step}", "WARN")
+            if invalid is None:
+                self._event(f"policy missed its {deadline:.2f} s deadline at step {obs.step}", "WARN")
         else:
             self._last_answer_s = self.clock.now()
         self._last_result = result
@@ -263,7 +270,7 @@ class MissionRunner:
             self.latest["result"] = result
         self._log_json("/policy/output", {
             "step": obs.step, "policy": self.policy.name, "latency_s": latency, "deadline_s": deadline,
-            "answered": result is not None,
+            "answered": result is not None, **({"rejected": invalid} if invalid else {}),
             **({} if result is None else {
                 "waypoint": {"dx": result.waypoint.dx, "dz": result.waypoint.dz, "dyaw": result.waypoint.dyaw},
                 "stop_prob": result.stop_prob, "grounded": result.grounded, "confidence": result.confidence,
@@ -502,6 +509,8 @@ class MissionRunner:
     def _event(self, text: str, level: str = "INFO") -> None:
         if self.log is not None:
             self.log.event(text, level, self._t_ns())
+            if level in ("WARN", "ERROR"):
+                self.log.flush()  # what led up to a safety event must survive whatever comes next
         self.latest.setdefault("events", [])
         events = self.latest["events"]
         assert isinstance(events, list)
@@ -538,6 +547,16 @@ class MissionRunner:
 def decision_reason(sm: MissionStateMachine) -> str:
     hist = sm.history
     return hist[-1].reason if hist else "not started"
+
+
+def _invalid_answer(r: PolicyResult) -> str | None:
+    """Why a policy answer cannot be used, or None."""
+    wp = r.waypoint
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (wp.dx, wp.dz, wp.dyaw)):
+        return f"non-finite waypoint ({wp.dx}, {wp.dz}, {wp.dyaw})"
+    if not (isinstance(r.stop_prob, (int, float)) and 0.0 <= r.stop_prob <= 1.0):
+        return f"stop probability {r.stop_prob!r} outside [0, 1]"
+    return None
 
 
 def _sp_dict(sp: Setpoint) -> dict[str, float]:
