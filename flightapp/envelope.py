@@ -44,6 +44,9 @@ class EnvelopeLimits:
     max_time_aloft_s: float = 900.0  # beyond: hard (the caller yields / lands)
     battery_reserve: float = 0.20  # fraction 0..1; below: hard
     max_position_innovation_m: float = 8.0  # a position estimate jumping further: hard
+    # Sinking faster than the descent limit by this much was never commanded: a lost motor or loss
+    # of control. Nothing the app can send will fix it, so it hands over at once.
+    uncommanded_descent_margin_m_s: float = 2.5
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -60,6 +63,7 @@ class EnvelopeLimits:
             "lookahead_s",
             "max_time_aloft_s",
             "max_position_innovation_m",
+            "uncommanded_descent_margin_m_s",
         )
         for name in positive:
             if getattr(self, name) <= 0:
@@ -140,7 +144,7 @@ class EnvelopeContext:
     """Vehicle facts the envelope needs at the time of the setpoint."""
 
     position_ned_m: tuple[float, float, float]  # relative to home
-    velocity_ned_m_s: tuple[float, float, float]  # kept for the verdict log; rules use position only
+    velocity_ned_m_s: tuple[float, float, float]  # for the verdict log and the loss-of-control rule
     yaw_rad: float
     altitude_m: float  # above home, positive up
     time_aloft_s: float
@@ -177,6 +181,9 @@ def _hard_reasons(sp: Setpoint, ctx: EnvelopeContext, limits: EnvelopeLimits) ->
         # Without a valid state no rule below can be verified, so nothing but a hover is safe.
         reasons.append("non-finite vehicle state")
         return reasons
+    sink = ctx.velocity_ned_m_s[2]
+    if math.isfinite(sink) and sink > limits.max_descent_speed_m_s + limits.uncommanded_descent_margin_m_s:
+        reasons.append(f"falling at {sink:.1f} m/s (loss of control)")
     if not ctx.position_innovation_m <= limits.max_position_innovation_m:
         reasons.append(f"position estimate jumped {ctx.position_innovation_m:.1f} m")
     if ctx.battery_fraction is not None and not ctx.battery_fraction >= limits.battery_reserve:

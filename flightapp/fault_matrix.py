@@ -61,6 +61,8 @@ CASES: tuple[FaultCase, ...] = (
     FaultCase("position_drift", "position error grows at 0.3 m/s", "continue",
               {"kind": "position_drift", "rate_ned": [0.3, 0.0, 0.0]}),
     FaultCase("motor_degraded", "one motor at 60 % thrust", "continue", {"kind": "motor", "index": 2, "health": 0.6}),
+    FaultCase("motor_lost", "one motor lost (a quad cannot hold attitude on three)", "yield",
+              {"kind": "motor", "index": 2, "health": 0.0}, react_within_s=2.0),
     FaultCase("battery_low", "battery sags to 15 %", "yield", {"kind": "battery", "remaining": 0.15},
               react_within_s=2.0),
     FaultCase("battery_critical", "battery sags to 5 % (autopilot lands)", "land",

@@ -252,3 +252,14 @@ def test_a_jumping_position_estimate_is_a_hard_violation() -> None:
     v = check(Setpoint(2.0, 0.0, 0.0, 0.0), _replace(ctx, position_innovation_m=25.0), limits)
     assert v.hard and v.setpoint_sent == Setpoint.hover() and "jumped 25.0 m" in v.reasons[0]
     assert check(Setpoint(2.0, 0.0, 0.0, 0.0), _replace(ctx, position_innovation_m=float("nan")), limits).hard
+
+
+def test_falling_faster_than_any_command_is_a_loss_of_control() -> None:
+    from flightapp.envelope import EnvelopeContext, EnvelopeLimits, Setpoint, check
+
+    limits = EnvelopeLimits()
+    ok = EnvelopeContext((0.0, 0.0, -20.0), (0.0, 0.0, 1.5), 0.0, 20.0, 30.0, 0.9)
+    assert not check(Setpoint(0.0, 0.0, 1.5, 0.0), ok, limits).hard  # the fastest commanded descent
+    falling = EnvelopeContext((0.0, 0.0, -20.0), (0.0, 0.0, 6.0), 0.0, 20.0, 30.0, 0.9)
+    v = check(Setpoint(0.0, 0.0, 0.0, 0.0), falling, limits)
+    assert v.hard and "loss of control" in v.reasons[0]
