@@ -21,6 +21,7 @@ Every key is optional except ``instruction``; unknown keys and wrong types are e
 from __future__ import annotations
 
 import math
+import reprlib
 import re
 import tomllib
 import typing
@@ -201,7 +202,7 @@ class MissionSpec:
         }
         unknown = sorted(set(doc) - known)
         if unknown:
-            raise MissionSpecError(f"unknown key(s): {', '.join(unknown)}")
+            raise MissionSpecError(f"unknown key(s): {_short(unknown, 100)}")
         if "instruction" not in doc:
             raise MissionSpecError("missing key: instruction")
         kwargs: dict[str, Any] = {"instruction": _typed(doc["instruction"], str, "instruction")}
@@ -253,18 +254,24 @@ class MissionSpec:
             raise MissionSpecError(f"{path}: {exc}") from exc
 
 
+def _short(value: Any, limit: int = 60) -> str:
+    """A bounded one-line repr for error messages (outside input can be huge)."""
+    text = reprlib.repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _typed(value: Any, kind: type, where: str) -> Any:
     """Check a TOML value against a field type; ints are accepted for floats, bools never for numbers."""
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise MissionSpecError(f"{where} must be a number, got {type(value).__name__} {value!r}")
+            raise MissionSpecError(f"{where} must be a number, got {type(value).__name__} {_short(value)}")
         return float(value)
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise MissionSpecError(f"{where} must be an integer, got {type(value).__name__} {value!r}")
+            raise MissionSpecError(f"{where} must be an integer, got {type(value).__name__} {_short(value)}")
         return value
     if not isinstance(value, kind):
-        raise MissionSpecError(f"{where} must be a {kind.__name__}, got {type(value).__name__} {value!r}")
+        raise MissionSpecError(f"{where} must be a {kind.__name__}, got {type(value).__name__} {_short(value)}")
     return value
 
 
@@ -275,7 +282,7 @@ def _from_table(cls: type, table: Any, section: str) -> Any:
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(table) - names)
     if unknown:
-        raise MissionSpecError(f"[{section}] unknown key(s): {', '.join(unknown)}")
+        raise MissionSpecError(f"[{section}] unknown key(s): {_short(unknown, 100)}")
     kwargs = {}
     for key, value in table.items():
         # `float | None` fields: None cannot come from TOML, so check against the non-None member.
