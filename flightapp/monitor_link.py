@@ -222,6 +222,13 @@ def build_snapshot(
                     "waypoint": {"dx": _num(wp.dx, 2), "dz": _num(wp.dz, 2), "dyaw": _num(wp.dyaw, 3)},
                 }
             )
+            remote = result.info.get("remote") if isinstance(result.info, dict) else None
+            if isinstance(remote, dict):  # a ground server: where the step's time went
+                server = remote.get("server") or {}
+                snap["policy"]["remote"] = {
+                    "rtt_s": _num(remote.get("rtt_s"), 4), "comm_s": _num(remote.get("comm_s"), 4),
+                    "infer_s": _num(server.get("infer_s"), 4), "reconnects": remote.get("reconnects"),
+                }
     if images:
         snap["images"] = (cache or _ImageCache()).get(obs, result)
     return snap

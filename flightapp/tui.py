@@ -239,6 +239,14 @@ def policy_text(snap: dict[str, Any] | None) -> Text:
     wp = p.get("waypoint")
     if wp:
         t.append(f"   waypoint dx {_v(wp['dx'])} dz {_v(wp['dz'])} dyaw {_v(wp['dyaw'], '{:.2f}')}")
+    r = p.get("remote")
+    if r:
+        def ms(v: Any) -> str:
+            return _v(None if v is None else 1000 * v, "{:.1f}", " ms")
+
+        t.append("\nremote    ", "grey70")
+        t.append(f"rtt {ms(r.get('rtt_s'))}  server {ms(r.get('infer_s'))}  link {ms(r.get('comm_s'))}"
+                 f"  reconnects {r.get('reconnects')}")
     return t
 
 

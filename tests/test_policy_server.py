@@ -327,3 +327,27 @@ def test_bench_remote_measures_both_paths(tmp_path) -> None:  # type: ignore[no-
     res = json.loads(out.read_text())
     assert res["local_p50_ms"] > 0 and res["remote_p50_ms"] > res["server_infer_p50_ms"] > 0
     assert res["transport_p50_ms"] > 0 and res["throughput_2_vehicles_rps"] > 0 and res["mean_batch_size"] >= 1
+
+
+def test_the_dashboard_shows_where_a_remote_step_went() -> None:
+    from flightapp.cameras import SimCameraSource
+    from flightapp.inprocess_vehicle import InProcessVehicle
+    from flightapp.monitor_link import build_snapshot
+    from flightapp.runner import MissionRunner
+    from flightapp.tui import policy_text
+    from mission.spec import MissionSpec
+    from sim.scenario import default_scenario
+    from sim.vehicle import SimVehicle
+
+    with running(EchoServed()) as server:
+        p = client(server)
+        result = p.predict(obs(4))
+    sim = SimVehicle()
+    runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(default_scenario().world(), lambda: sim.pose_snapshot[:2]),
+                           p, MissionSpec("land on the red truck"))
+    runner.latest["result"] = result
+    runner.latest["latency_s"] = 0.01
+    snap = build_snapshot(runner, images=False)
+    assert snap["policy"]["remote"]["rtt_s"] > 0 and snap["policy"]["remote"]["reconnects"] == 0
+    text = policy_text(snap).plain
+    assert "rtt" in text and "link" in text and "reconnects 0" in text
