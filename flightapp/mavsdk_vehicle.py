@@ -63,9 +63,9 @@ class _Latest:
 class MavsdkVehicle:
     """Vehicle protocol over mavsdk v4 (`udpin://0.0.0.0:14540` for PX4 SITL and our `flightapp sim`)."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, clock: WallClock | None = None) -> None:
         self.url = url
-        self.clock = WallClock()
+        self.clock = clock or WallClock()
         self._latest = _Latest()
         self._status: list[tuple[str, str]] = []
         self._tasks: list[asyncio.Task] = []

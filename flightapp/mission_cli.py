@@ -114,7 +114,8 @@ def _remote_policy(args: argparse.Namespace, spec: MissionSpec):  # type: ignore
             raise UserError(str(e)) from None
     token = args.policy_token or os.environ.get("FLIGHTAPP_POLICY_TOKEN")
     # The client gives up a little before the runner's own deadline, so the next step can ask afresh.
-    policy = RemotePolicy(args.policy, token=token, timeout_s=0.9 * spec.timeouts.policy_deadline_s,
+    speed = args.speed if args.connect is None and not args.lockstep else 1.0  # see ScaledWallClock
+    policy = RemotePolicy(args.policy, token=token, timeout_s=0.9 * spec.timeouts.policy_deadline_s / speed,
                           expect_sha256=expect)
     policy.connect()
     return policy
@@ -207,6 +208,7 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
             camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2], sim.camera_fault)
         else:
             from flightapp.mavsdk_vehicle import MavsdkVehicle
+            from flightapp.vehicle import ScaledWallClock
 
             if args.connect is None:
                 from flightapp.embedded_sitl import EmbeddedSitl
@@ -230,7 +232,8 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                     camera = SimCameraSource(scenario.world(), client.pose, client.camera_fault)
                 else:
                     raise UserError("no camera: give --front-camera/--down-camera, or --scenario for a flightapp sim")
-            vehicle = MavsdkVehicle(url)
+            # Our own SITL runs --speed times real time: the mission keeps time by the vehicle's seconds.
+            vehicle = MavsdkVehicle(url, ScaledWallClock(args.speed) if sitl is not None else None)
         runner = MissionRunner(vehicle, camera, policy, spec, log, operator,
                                RunnerConfig(connect_timeout_s=args.connect_timeout,
                                             take_control_airborne=args.take_control))

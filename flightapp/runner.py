@@ -243,7 +243,9 @@ class MissionRunner:
             else:
                 self._pending = asyncio.ensure_future(asyncio.to_thread(self.policy.predict, obs))
                 try:
-                    result = await asyncio.wait_for(asyncio.shield(self._pending), deadline)
+                    # the deadline is in mission seconds; a sped-up SITL's clock runs faster than the wall
+                    wall = deadline / getattr(self.clock, "speed", 1.0)
+                    result = await asyncio.wait_for(asyncio.shield(self._pending), wall)
                 except TimeoutError:
                     result = None
                 except PolicyUnavailable as e:

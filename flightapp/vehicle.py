@@ -61,6 +61,22 @@ class WallClock:
         await asyncio.sleep(max(0.0, seconds))
 
 
+class ScaledWallClock(WallClock):
+    """The clock of a SITL running ``speed`` times faster than real time: the mission's seconds
+    (replanning period, deadlines, timeouts) are the vehicle's seconds, so a waypoint meant for one
+    second is flown for one simulated second, not ``speed`` of them."""
+
+    def __init__(self, speed: float) -> None:
+        self.speed = float(speed)
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return self._t0 + (time.monotonic() - self._t0) * self.speed
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(max(0.0, seconds) / self.speed)
+
+
 class Vehicle(Protocol):
     """A multirotor the app flies with offboard body-velocity + yaw-rate setpoints."""
 

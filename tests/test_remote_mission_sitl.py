@@ -44,9 +44,14 @@ def wait_requests(port: int, n: int, timeout_s: float) -> None:
         time.sleep(0.2)
 
 
-def mission(port: int, log_dir: Path) -> subprocess.Popen[str]:
+def mission(port: int, log_dir: Path, yield_s: float | None = None) -> subprocess.Popen[str]:
+    extra = []
+    if yield_s is not None:  # the configurable time without answers before the app yields
+        spec = log_dir / "mission.toml"
+        spec.write_text(f'instruction = "land on the red truck"\n[timeouts]\npolicy_yield_s = {yield_s}\n')
+        extra = ["--mission", str(spec)]
     return subprocess.Popen([sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--policy",
-                             f"ws://127.0.0.1:{port}", "--speed", "2", "--json", "--log-dir", str(log_dir)],
+                             f"ws://127.0.0.1:{port}", "--speed", "2", "--json", "--log-dir", str(log_dir), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
 
 
@@ -57,7 +62,8 @@ def outputs(log: Path) -> list[dict]:
 def test_server_killed_mid_flight_hover_then_reconnect_and_land(tmp_path: Path, free_port) -> None:  # type: ignore[no-untyped-def]
     port = free_port("tcp")
     server = serve(port)
-    app = mission(port, tmp_path)
+    # At x2 the server's ~2 s outage plus its restart is ~10 mission seconds: allow 30 before yielding.
+    app = mission(port, tmp_path, yield_s=30.0)
     try:
         wait_requests(port, 12, 120)
         server.send_signal(signal.SIGKILL)
