@@ -185,7 +185,7 @@ def run_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
     from flightapp.mcap_log import FlightLog
     from flightapp.policies import make_policy
     from flightapp.runner import MissionRunner, RunnerConfig
-    from mission.spec import MissionSpec, Timeouts
+    from mission.spec import MissionSpec
     from sim.scenario import default_scenario
     from sim.sitl import scenario_vehicle_kwargs
     from sim.vehicle import SimVehicle

@@ -17,13 +17,14 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
-import ipaddress
 import json
 import math
 import time
 from typing import Any, Self
 
 import numpy as np
+
+from flightapp.net import is_loopback
 
 __all__ = [
     "COMMANDS",
@@ -43,13 +44,6 @@ DEFAULT_PORT = 14650
 _MAX_LINE = 64 * 1024
 
 
-def _is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _num(x: Any, nd: int = 3) -> float | None:
@@ -241,7 +235,7 @@ class MonitorServer:
     def __init__(
         self, runner: Any, operator: Any, host: str = "127.0.0.1", port: int = 0, rate_hz: float = SNAPSHOT_HZ
     ) -> None:
-        if not _is_loopback(host):
+        if not is_loopback(host):
             raise ValueError(f"the monitor link is loopback only (got host {host!r})")
         self.runner = runner
         self.operator = operator
@@ -343,7 +337,7 @@ class MonitorClient:
     """Async client: ``await connect()``, then ``latest`` / ``await next_snapshot()`` and ``await send(cmd)``."""
 
     def __init__(self, port: int, host: str = "127.0.0.1") -> None:
-        if not _is_loopback(host):
+        if not is_loopback(host):
             raise ValueError(f"the monitor link is loopback only (got host {host!r})")
         self.host, self.port = host, port
         self.latest: dict[str, Any] | None = None

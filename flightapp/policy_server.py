@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import hmac
-import ipaddress
 import json
 import logging
 import signal
@@ -32,6 +31,7 @@ import numpy as np
 
 from flightapp import wire
 from flightapp.errors import UserError
+from flightapp.net import is_loopback
 from flightapp.policy import Observation, PolicyResult
 from mission.action import DEFAULT_ACTION_SPEC
 from mission.spec import DirectionPrior
@@ -128,13 +128,6 @@ class ServerConfig:
     image_size: tuple[int, int] = (224, 224)
 
 
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 @dataclass

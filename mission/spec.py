@@ -21,8 +21,8 @@ Every key is optional except ``instruction``; unknown keys and wrong types are e
 from __future__ import annotations
 
 import math
-import reprlib
 import re
+import reprlib
 import tomllib
 import typing
 from dataclasses import dataclass, field, fields
