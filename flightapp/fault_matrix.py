@@ -127,7 +127,7 @@ class FaultyPolicy:
         self._on_fault = on_fault
         self._first_step: int | None = None
         self.fault_step: int | None = None
-        self.server_hooks: tuple[Callable[[], None], Callable[[], None]] | None = None
+        self.restart_server: Callable[[], None] | None = None  # server_restart: brings the server back
 
     def reset(self, instruction: str) -> None:
         self.inner.reset(instruction)
@@ -142,9 +142,9 @@ class FaultyPolicy:
         active = self.fault_step is not None and (
             self.case.app_fault_steps == 0 or obs.step < self.fault_step + self.case.app_fault_steps)
         kind = self.case.app_fault
-        if kind == "server_restart" and self.server_hooks is not None and self.fault_step is not None:
+        if kind == "server_restart" and self.restart_server is not None and self.fault_step is not None:
             if obs.step == self.fault_step + self.case.app_fault_steps:
-                self.server_hooks[1]()  # the server comes back
+                self.restart_server()
         if active and kind == "policy_stall":
             raise PolicyUnavailable("injected: policy stalled past its deadline")
         if active and kind == "policy_exception":
@@ -226,7 +226,7 @@ def run_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
         inner = make_policy("baseline")
     policy = FaultyPolicy(inner, case, inject)
     if server is not None:
-        policy.server_hooks = (server.stop, server.start)
+        policy.restart_server = server.start
     camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2], sim.camera_fault)
     runner = MissionRunner(InProcessVehicle(sim), camera, policy, spec, log, config=RunnerConfig(fly_abort=False))
     try:

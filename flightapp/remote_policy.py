@@ -64,9 +64,7 @@ class RemotePolicy:
             return self._open(self.connect_timeout_s)
         except HandshakeError:
             raise
-        except (OSError, TimeoutError, wire.WireError) as e:
-            raise UserError(f"cannot reach the policy server {self.url}: {_why(e)}") from None
-        except Exception as e:  # websockets' handshake failures (bad URL, HTTP error) have their own types
+        except Exception as e:  # OSError, timeouts, bad replies, and websockets' own handshake failures
             raise UserError(f"cannot reach the policy server {self.url}: {_why(e)}") from None
 
     def _open(self, timeout_s: float) -> dict[str, Any]:
