@@ -1,0 +1,31 @@
+"""`flightapp eval`: closed-loop episodes in lockstep, the paper's table and its JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from tests.test_mission_cli import assert_one_line_error, flightapp
+
+
+def test_eval_scores_the_oracle_and_blind_flight_apart(tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    proc = flightapp("eval", "--split", "seen", "--episodes", "1", "--policy", "oracle", "--policy", "fixed",
+                     "--workers", "1", "--max-steps", "120", "--json", str(out), timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "split seen, 1 episodes, prior benchmark" in proc.stdout and "oracle" in proc.stdout
+    report = json.loads(out.read_text())
+    oracle, fixed = report["rows"]["oracle"], report["rows"]["fixed"]
+    for row in (oracle, fixed):
+        assert set(row["full"]) >= {"sr", "osr", "spl", "ne", "n"} and row["full"]["n"] == 1
+        assert row["easy"]["n"] + row["hard"]["n"] == 1
+    # The first seen episode's target is 251 m away and not straight ahead: flying blind misses it.
+    assert oracle["full"]["sr"] == 100.0 and oracle["full"]["ne"] < 20.0 and oracle["full"]["spl"] > 50.0
+    assert fixed["full"]["sr"] == 0.0 and fixed["full"]["ne"] > 20.0
+    detail = {d["policy"]: d for d in report["episodes_detail"]}
+    assert detail["oracle"]["stopped"] and not detail["fixed"]["stopped"]
+
+
+def test_eval_bad_arguments_are_one_line_errors() -> None:
+    assert_one_line_error(flightapp("eval", "--policy", "nope", "--episodes", "1"), "nope")
+    assert_one_line_error(flightapp("eval", "--episodes", "0"), "--episodes")

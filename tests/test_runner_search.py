@@ -1,0 +1,83 @@
+"""With no rough target, a policy that needs a prior (FreqNav) gets the search pattern's, in lockstep."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+from flightapp.cameras import SimCameraSource
+from flightapp.inprocess_vehicle import InProcessVehicle
+from flightapp.mcap_log import FlightLog
+from flightapp.mcap_read import read_messages
+from flightapp.policy import Observation, PolicyResult
+from flightapp.runner import MissionRunner, RunnerConfig
+from mission.action import Waypoint
+from mission.search import SEARCH_LANE_M
+from mission.spec import MissionSpec, RoughTarget, Timeouts
+from sim.scenario import default_scenario
+from sim.sitl import scenario_vehicle_kwargs
+from sim.vehicle import SimVehicle
+
+
+class PriorFollower:
+    """Turns toward the prior's bearing and flies on: what a prior-trained policy does with no target
+    in view. Records every prior it was shown."""
+
+    name = "prior-follower"
+
+    def __init__(self, needs_prior: bool) -> None:
+        self.needs_prior = needs_prior
+        self.priors: list = []
+
+    def reset(self, instruction: str) -> None:
+        self.priors.clear()
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        self.priors.append(obs.prior)
+        if obs.prior is None:
+            return PolicyResult(Waypoint(0.0, 0.0, 0.0), 0.0, False)
+        turn = max(-0.7, min(0.7, obs.prior.eta_rad))
+        return PolicyResult(Waypoint(6.0 if abs(obs.prior.eta_rad) < 0.5 else 1.0, 0.0, turn), 0.0, False)
+
+
+def _fly(policy: PriorFollower, spec: MissionSpec, log: FlightLog | None = None) -> None:
+    scenario = default_scenario()
+    sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
+    runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2]),
+                           policy, spec, log=log, config=RunnerConfig(fly_abort=False))
+    asyncio.run(runner.run())
+
+
+def test_a_prior_needing_policy_flies_the_search_pattern_and_it_is_logged(tmp_path: Path) -> None:
+    policy = PriorFollower(needs_prior=True)
+    log = FlightLog.open(tmp_path, "search")
+    try:
+        _fly(policy, MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=60)), log)
+    finally:
+        log.close()
+    assert policy.priors and all(p is not None and p.distance_m is not None for p in policy.priors)
+    # First point: one lane ahead of the vehicle along its take-off heading (north here).
+    assert math.isclose(policy.priors[0].distance_m, SEARCH_LANE_M, abs_tol=3.0)
+    observations = [m.data for m in read_messages(log.path, ["/observation"])]
+    visited = [o["search_points_visited"] for o in observations]
+    assert visited[-1] >= 1 and visited == sorted(visited)  # it reached the first corner and moved on
+    events = " ".join(m.data.message for m in read_messages(log.path, ["/events"]))
+    assert "expanding square" in events and "search point 1 reached" in events
+
+
+def test_no_search_pattern_for_a_policy_that_searches_itself_or_with_an_area() -> None:
+    own = PriorFollower(needs_prior=False)
+    _fly(own, MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=5)))
+    assert own.priors and all(p is None for p in own.priors)
+    area = PriorFollower(needs_prior=True)
+    rough = RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)
+    _fly(area, MissionSpec("land on the red truck", rough_target=rough, timeouts=Timeouts(max_steps=5)))
+    assert all(math.isclose(p.distance_m, math.hypot(130.0, 75.0), rel_tol=0.1) for p in area.priors)
+
+
+def test_a_compass_word_gives_a_sweep_along_its_bearing() -> None:
+    policy = PriorFollower(needs_prior=True)
+    _fly(policy, MissionSpec("the red truck is east of here, land on it", timeouts=Timeouts(max_steps=5)))
+    eta = policy.priors[0].eta_rad  # relative to a vehicle facing north: about +90 degrees
+    assert math.isclose(eta, math.pi / 2, abs_tol=0.2)
