@@ -52,7 +52,6 @@ mask over the stacked front (top) and down (bottom) views.
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +60,7 @@ import numpy as np
 
 from flightapp.policy import Observation, PolicyResult
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint
+from mission.search import expanding_square, parse_compass
 from sim.camera import DOWN_CAMERA, FRONT_CAMERA
 from sim.scenario import parse_target
 from sim.world import CATEGORY_SIZES, COLOURS
@@ -93,26 +93,14 @@ FRONT_RANGE_GATE = math.log(1.6)  # front-view ranges agree within this factor
 BRAKE_M_S2 = 1.5  # forward speed may drop this much per step ...
 ACCEL_M_S2 = 1.5  # ... and rise this much  # over a candidate this many steps without seeing it in the down view: drop it
 
-_COMPASS = {
-    "north": 0.0, "north-east": 45.0, "east": 90.0, "south-east": 135.0,
-    "south": 180.0, "south-west": -135.0, "west": -90.0, "north-west": -45.0,
-}
-_COMPASS_RE = re.compile(r"\b(north|south)[\s-]?(east|west)\b|\b(north|south|east|west)\b")
 _GREYS = ("white", "silver")
+
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 def _sinc(x: float) -> float:
     return 1.0 if abs(x) < 1e-9 else math.sin(x) / x
-
-def parse_compass(instruction: str) -> float | None:
-    """Compass bearing (rad, clockwise from north) of a direction word in the instruction, or None."""
-    m = _COMPASS_RE.search(instruction.lower())
-    if m is None:
-        return None
-    word = f"{m.group(1)}-{m.group(2)}" if m.group(1) else m.group(3)
-    return math.radians(_COMPASS[word])
 
 # -- colour segmentation ----------------------------------------------------------------------------
 
@@ -585,7 +573,7 @@ class ColourBaselinePolicy:
                 fwd = obs.prior.distance_m * math.cos(obs.prior.eta_rad)
                 right = obs.prior.distance_m * math.sin(obs.prior.eta_rad)
                 return self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=1.0), "search-prior"
-            s.plan = _square((pn, pe), 60.0, 10)
+            s.plan = expanding_square((pn, pe), 60.0, 10)
             s.plan_kind = "prior-square"
         if obs.prior is not None and obs.prior.distance_m is None and s.plan_kind == "square":
             # Bearing-only prior from the mission spec: same as a compass word.
@@ -594,7 +582,7 @@ class ColourBaselinePolicy:
         while s.plan and math.hypot(s.plan[0][0] - pn, s.plan[0][1] - pe) < WAYPOINT_REACHED_M:
             s.plan.pop(0)
         if not s.plan:
-            s.plan = _square((pn, pe), SEARCH_LANE_M, 12)
+            s.plan = expanding_square((pn, pe), SEARCH_LANE_M, 12)
             s.plan_kind = "square-again"
         fwd, right = _to_body(obs, *s.plan[0])
         return self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=1.0), f"search-{s.plan_kind}"
@@ -612,16 +600,4 @@ class ColourBaselinePolicy:
             for along, side in ((420.0, 0.0), (380.0, 120.0), (120.0, 60.0), (120.0, -60.0), (380.0, -120.0)):
                 pts.append((pn + along * u[0] + side * v[0], pe + along * u[1] + side * v[1]))
             return pts, "compass"
-        return _square((pn, pe), SEARCH_LANE_M, 12), "square"
-
-def _square(centre: tuple[float, float], lane: float, legs: int) -> list[tuple[float, float]]:
-    """Corners of an expanding square around centre (legs of lane, lane, 2 lane, 2 lane, ...)."""
-    n, e = centre
-    pts = []
-    dirs = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))
-    for k in range(legs):
-        step = lane * (k // 2 + 1)
-        dn, de = dirs[k % 4]
-        n, e = n + dn * step, e + de * step
-        pts.append((n, e))
-    return pts
+        return expanding_square((pn, pe), SEARCH_LANE_M, 12), "square"

@@ -38,10 +38,12 @@ from typing import Any
 import numpy as np
 
 from flightapp.errors import UserError
+from flightapp.workers import share_cores
 
 FORMAT_VERSION = 1
 COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000}  # eval uses 10_000+
 GROUNDING_HORIZON = 3
+ACQUIRE_PX = 12  # target pixels (front + down) at which the searching expert has seen the target
 SHARD_SIZE = 2000
 
 
@@ -53,6 +55,8 @@ class CollectJob:
     beta: float  # DAgger: probability the expert's (noisy) action is executed rather than the learner's
     checkpoint: str | None
     max_steps: int
+    search: bool = False  # no area prior: the mission's search pattern, and an expert that searches
+    randomize: bool = False  # domain randomisation of the ground colours (CameraRig ground_tint)
 
 
 def rough_target_for(scenario, seed: int):  # type: ignore[no-untyped-def]
@@ -85,6 +89,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     from flightapp.mcap_log import encode_jpeg
     from flightapp.policy import Observation
     from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
+    from mission.search import SearchPlan, parse_compass
     from mission.spec import direction_prior
     from sim.camera import CameraRig, euler_to_quat
     from sim.expert import Expert
@@ -94,9 +99,16 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([COLLECT_SEED_BASE[job.split], job.index])
     scenario = random_scenario(COLLECT_SEED_BASE[job.split] + job.index, job.split)
     world = scenario.world()
-    rig = CameraRig(world)
+    tint = tuple(float(g) for g in rng.uniform(0.8, 1.2) * rng.uniform(0.78, 1.22, 3)) if job.randomize else None
+    rig = CameraRig(world, ground_tint=tint)
     expert = Expert.for_world(world)
     rough = rough_target_for(scenario, COLLECT_SEED_BASE[job.split] + job.index)
+    search: SearchPlan | None = None
+    if job.search:
+        # As the mission flies when the operator gives no area: the scenario's own area if it has
+        # one, else the runner's search pattern (mission/search.py); the expert follows the pattern
+        # until the target is in view, then flies to it (and keeps to it: seen once is enough).
+        rough = rough_target_for(scenario, 0) if scenario.rough_target is not None else None
     norm = ActionNormalizer(tiny())
     learner = _learner(job.checkpoint) if job.checkpoint and job.beta < 1.0 else None
 
@@ -106,19 +118,29 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     vel = np.zeros(3)
     out: dict[str, list[Any]] = {k: [] for k in ("front", "down", "instruction", "state", "history", "action",
                                                  "stop", "heatmap", "target_visible", "target_distance", "step")}
+    acquired = False
     for t in range(job.max_steps):
-        label = expert.step(pos, yaw)
         speed = float(np.linalg.norm(vel[:2]))
         q = euler_to_quat(float(rng.normal(0, math.radians(2.5))),
                           float(rng.normal(-math.radians(1.5) * speed, math.radians(2.5))), yaw)
         front, down = rig.render(pos, q)
-        prior = direction_prior(float(pos[0]), float(pos[1]), yaw, rough)
+        pixels = sum(rig.target_visible_pixels(pos, q)) if world.target is not None else 0
+        area = rough
+        if job.search and rough is None:
+            if search is None:
+                search = SearchPlan.start(float(pos[0]), float(pos[1]), yaw, parse_compass(scenario.instruction))
+            area = search.prior_target(float(pos[0]), float(pos[1]))
+            acquired = acquired or pixels >= ACQUIRE_PX
+        searching = area is not None and search is not None and not acquired
+        point = (area.north_m, area.east_m) if searching and area is not None else None
+        label = expert.cruise_to(pos, yaw, point) if point is not None else expert.step(pos, yaw)
+        prior = direction_prior(float(pos[0]), float(pos[1]), yaw, area)
         obs = Observation(t, float(t), front, down, scenario.instruction, prior, pos.copy(), vel.copy(), yaw,
                           float(-pos[2]))
         # Where the expert will be h_g steps ahead, on the ground below it: the grounding target.
         fpos, fyaw = pos.copy(), yaw
         for _ in range(GROUNDING_HORIZON):
-            s = expert.step(fpos, fyaw)
+            s = expert.cruise_to(fpos, fyaw, point) if point is not None else expert.step(fpos, fyaw)
             if s.stop:
                 break
             end, fyaw = waypoint_endpoint(tuple(fpos), fyaw, s.waypoint)
@@ -126,7 +148,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         ground = np.array([fpos[0], fpos[1], 0.0])
         uv_f = rig.project(ground, pos, q, "front")
         uv_d = rig.project(ground, pos, q, "down")
-        visible = sum(rig.target_visible_pixels(pos, q)) > 0 if world.target is not None else False
+        visible = pixels > 0
         wp = label.waypoint
         out["front"].append(encode_jpeg(front, 90))
         out["down"].append(encode_jpeg(down, 90))
@@ -196,13 +218,17 @@ def write_shard(path: Path, episodes: list[dict[str, Any]]) -> int:
 
 
 def collect(out_dir: Path, split: str, episodes: int, workers: int, noise: float, beta: float,
-            checkpoint: str | None, max_steps: int, start_index: int = 0) -> dict[str, Any]:
+            checkpoint: str | None, max_steps: int, start_index: int = 0, search_fraction: float = 0.0,
+            randomize: bool = False) -> dict[str, Any]:
     """Collect `episodes` episodes into out_dir (appending shards after any already there)."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create {out_dir}: {e.strerror}") from None
-    jobs = [CollectJob(split, start_index + i, noise, beta, checkpoint, max_steps) for i in range(episodes)]
+    # Every k-th episode searches (a deterministic share, so a dataset is reproducible).
+    jobs = [CollectJob(split, start_index + i, noise, beta, checkpoint, max_steps,
+                       search=search_fraction > 0 and (i * search_fraction) % 1.0 + search_fraction > 1.0 - 1e-9,
+                       randomize=randomize) for i in range(episodes)]
     existing = sorted(out_dir.glob("shard-*.npz"))
     shard_no = len(existing)
     pending: list[dict[str, Any]] = []
@@ -229,6 +255,7 @@ def collect(out_dir: Path, split: str, episodes: int, workers: int, noise: float
                                                                           "runs": []}
     meta["runs"].append({"split": split, "episodes": episodes, "start_index": start_index, "noise": noise,
                          "beta": beta, "checkpoint": checkpoint, "samples": n_samples,
+                         "search_fraction": search_fraction, "randomize": randomize,
                          "seconds": round(time.perf_counter() - t0, 1), "command": " ".join(sys.argv)})
     meta["samples"] = sum(r["samples"] for r in meta["runs"])
     meta_path.write_text(json.dumps(meta, indent=1))
@@ -241,7 +268,7 @@ def _run(jobs: list[CollectJob], workers: int, bar):  # type: ignore[no-untyped-
             yield collect_episode(job)
             bar.update(1)
         return
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    with ProcessPoolExecutor(max_workers=workers, initializer=share_cores, initargs=(workers,)) as pool:
         futures = [pool.submit(collect_episode, job) for job in jobs]
         for fut in as_completed(futures):
             yield fut.result()
@@ -266,11 +293,17 @@ def main(argv: list[str]) -> int:
     p.add_argument("--dagger", metavar="CHECKPOINT", help="execute this learner's actions (DAgger)")
     p.add_argument("--beta", type=float, default=0.5, help="DAgger: probability of executing the expert")
     p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--search-fraction", type=float, default=0.0,
+                   help="share of episodes flown without an area prior: the mission's search pattern, "
+                        "labelled by an expert that searches until it sees the target")
+    p.add_argument("--randomize", action="store_true",
+                   help="domain randomisation: random ground colour gains per episode")
     args = p.parse_args(argv)
-    if args.episodes < 1 or not 0 <= args.noise <= 1 or not 0 <= args.beta <= 1:
-        raise UserError("--episodes >= 1, --noise and --beta in [0, 1]")
+    if args.episodes < 1 or not all(0 <= v <= 1 for v in (args.noise, args.beta, args.search_fraction)):
+        raise UserError("--episodes >= 1; --noise, --beta and --search-fraction in [0, 1]")
     meta = collect(Path(args.out), args.split, args.episodes, args.workers, args.noise,
-                   args.beta if args.dagger else 1.0, args.dagger, args.max_steps, args.start_index)
+                   args.beta if args.dagger else 1.0, args.dagger, args.max_steps, args.start_index,
+                   args.search_fraction, args.randomize)
     print(f"{args.out}: {meta['samples']} samples in all ({meta['runs'][-1]['samples']} new, "
           f"{meta['runs'][-1]['seconds']} s)")
     return 0

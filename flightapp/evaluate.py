@@ -19,8 +19,12 @@ from pathlib import Path
 from typing import Any
 
 from flightapp.errors import UserError
+from flightapp.workers import share_cores
 
 DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav", "oracle")
+# benchmark: every episode gets a rough target area (TravelUAV gives a direction prior at every step);
+# scenario: only the hints the scenario itself has (an area, a compass word in the instruction, or none).
+PRIOR_MODES = ("benchmark", "scenario")
 SPLIT_SEED_BASE = {"seen": 10_000, "unseen-object": 20_000, "unseen-map": 30_000}
 
 
@@ -31,6 +35,7 @@ class EpisodeSpec:
     index: int
     max_steps: int
     checkpoint: str | None
+    prior: str = "benchmark"  # PRIOR_MODES
 
 
 def episode_scenario(split: str, index: int):  # type: ignore[no-untyped-def]
@@ -61,7 +66,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.collect import rough_target_for
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
-    from mission.spec import MissionSpec, Timeouts
+    from mission.spec import MissionSpec, RoughTarget, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.sitl import scenario_vehicle_kwargs
     from sim.vehicle import SimVehicle
@@ -69,7 +74,11 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     scenario = episode_scenario(ep.split, ep.index)
     world = scenario.world()
     sim = SimVehicle(seed=ep.index, **scenario_vehicle_kwargs(scenario))
-    rough = rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index)
+    if ep.prior == "benchmark":
+        rough = rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index)
+    else:
+        rt = scenario.rough_target
+        rough = None if rt is None else RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
     spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps))
     policy = _policy(ep.policy, scenario, ep.checkpoint)
     runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,
@@ -101,11 +110,11 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
 
 
 def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_steps: int,
-             checkpoint: str | None = None, progress: bool = True) -> dict[str, Any]:
+             checkpoint: str | None = None, progress: bool = True, prior: str = "benchmark") -> dict[str, Any]:
     """Run every policy on the same `episodes` scenarios; return the table rows and per-episode results."""
     from mission.metrics import EpisodeResult, aggregate
 
-    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint)
+    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior)
             for i in range(episodes) for p in policies]
     done: list[dict[str, Any]] = []
     bar = _progress(len(jobs), progress)
@@ -114,7 +123,7 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
             done.append(run_episode(job))
             bar.update(1)
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=share_cores, initargs=(workers,)) as pool:
             futures = [pool.submit(run_episode, job) for job in jobs]
             for fut in as_completed(futures):
                 done.append(fut.result())
@@ -126,7 +135,7 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
         results = [EpisodeResult(d["stopped"], d["final_position"], d["trajectory"], d["target_position"],
                                  d["gt_path_length_m"], d["gt_end_position"], d["landing_error_m"]) for d in eps]
         rows[p] = aggregate(results)
-    return {"split": split, "episodes": episodes, "rows": rows,
+    return {"split": split, "episodes": episodes, "prior": prior, "rows": rows,
             "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
                                       key=lambda d: (d["policy"], d["index"]))}
 
@@ -152,7 +161,7 @@ def _progress(total: int, enabled: bool):  # type: ignore[no-untyped-def]
 
 def format_table(report: dict[str, Any]) -> str:
     """The paper's table: one line per policy, NE / SR / OSR / SPL for Full, Easy and Hard."""
-    head = f"split {report['split']}, {report['episodes']} episodes"
+    head = f"split {report['split']}, {report['episodes']} episodes, prior {report.get('prior', 'benchmark')}"
     cols = "policy            | " + " | ".join(f"{g:^27}" for g in ("Full", "Easy", "Hard")) + " | land err"
     sub = "                  | " + " | ".join("  NE    SR    OSR   SPL   n" for _ in range(3)) + " |    m"
     lines = [head, cols, sub, "-" * len(cols)]
@@ -180,6 +189,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=200, help="horizon per episode (TravelUAV: 200)")
     p.add_argument("--checkpoint", help="FreqNav checkpoint directory (default: the shipped one)")
+    p.add_argument("--prior", default="benchmark", choices=PRIOR_MODES,
+                   help="benchmark: a rough target area every episode (default); scenario: only the "
+                        "scenario's own hints (often none: the policy must search)")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
     if args.episodes < 1 or args.workers < 1:
@@ -190,7 +202,8 @@ def main(argv: list[str]) -> int:
     for name in policies:
         if name not in policy_names():
             raise UserError(f"unknown policy {name!r} (choose from {', '.join(policy_names())})")
-    report = evaluate(policies, args.split, args.episodes, args.workers, args.max_steps, args.checkpoint)
+    report = evaluate(policies, args.split, args.episodes, args.workers, args.max_steps, args.checkpoint,
+                      prior=args.prior)
     print(format_table(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))

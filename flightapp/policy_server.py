@@ -45,6 +45,7 @@ class ServedModel(Protocol):
 
     name: str
     sha256: str
+    needs_prior: bool  # told to clients: the app then supplies a search pattern when it has no area
 
     def new_session(self) -> Any: ...
 
@@ -63,6 +64,7 @@ class FreqNavServed:
         self.policy = load_policy(checkpoint, name=name, device=device)
         self.name = name
         self.sha256 = str(read_meta(checkpoint).get("sha256", ""))
+        self.needs_prior = True
 
     def new_session(self) -> Any:
         from flightapp.freqnav.policy import Episode
@@ -89,6 +91,7 @@ class PerSessionServed:
         self._make()  # fail now, not at the first vehicle, if it cannot be built
         self.name = name
         self.sha256 = ""
+        self.needs_prior = False  # the baseline searches by itself
 
     def new_session(self) -> Any:
         return self._make()
@@ -226,7 +229,7 @@ class PolicyServer:
                     await ws.send(wire.encode(
                         "hello_ok", model=self.model.name, checkpoint_sha256=self.model.sha256,
                         action_spec=asdict(DEFAULT_ACTION_SPEC), image_size=list(self.config.image_size),
-                        max_message_bytes=self.config.max_message_bytes))
+                        max_message_bytes=self.config.max_message_bytes, needs_prior=self.model.needs_prior))
                 elif kind == "reset":
                     loop = asyncio.get_running_loop()
                     try:

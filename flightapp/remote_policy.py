@@ -41,6 +41,7 @@ class RemotePolicy:
                  expect_sha256: str | None = None, want_heatmap: bool = True) -> None:
         self.url = url
         self.name = "remote"
+        self.needs_prior = False  # set from the server's handshake
         self.token = token
         self.timeout_s = timeout_s
         self.connect_timeout_s = connect_timeout_s
@@ -85,6 +86,7 @@ class RemotePolicy:
         if self.server is None:
             self.server = reply
             self.name = reply["model"]
+            self.needs_prior = bool(reply.get("needs_prior", False))
         self._ws = ws
         return reply
 

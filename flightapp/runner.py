@@ -24,7 +24,8 @@ from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from flightapp.policy import Observation, Policy, PolicyResult, PolicyUnavailable
 from flightapp.vehicle import Telemetry, Vehicle, VehicleError
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
-from mission.spec import MissionSpec, direction_prior, wrap_pi
+from mission.search import SearchPlan, parse_compass
+from mission.spec import MissionSpec, RoughTarget, direction_prior, wrap_pi
 from mission.state_machine import (
     Command,
     Decision,
@@ -136,6 +137,7 @@ class MissionRunner:
         self._deadline_misses = 0
         self._pending: asyncio.Future | None = None
         self._last_result: PolicyResult | None = None
+        self._search: SearchPlan | None = None
         self.latest: dict[str, object] = {}  # for the monitor: last observation/result/setpoint
 
     # -- main loop ---------------------------------------------------------------------------
@@ -192,8 +194,8 @@ class MissionRunner:
     def _observe(self, tel: Telemetry) -> Observation:
         frames = self.camera.capture()
         rel = self._from_home(tel)
-        prior = direction_prior(float(tel.position_ned[0]), float(tel.position_ned[1]), tel.yaw_rad,
-                                self.spec.rough_target)
+        north, east = float(tel.position_ned[0]), float(tel.position_ned[1])
+        prior = direction_prior(north, east, tel.yaw_rad, self._rough_target(north, east, tel.yaw_rad))
         obs = Observation(
             step=self._step,
             capture_time_s=tel.time_s,
@@ -216,11 +218,32 @@ class MissionRunner:
                 "step": obs.step, "capture_time_s": obs.capture_time_s, "instruction": obs.instruction,
                 "prior": None if prior is None else {"eta_rad": prior.eta_rad, "label": prior.label,
                                                       "distance_m": prior.distance_m},
+                **({} if self._search is None else {"search_point": self._search.points[0],
+                                                     "search_points_visited": self._search.visited}),
                 "position_ned": obs.position_ned, "velocity_ned": obs.velocity_ned, "yaw_rad": obs.yaw_rad,
                 "altitude_m": obs.altitude_m, "state": obs.state_vector(),
             }, t_ns)
         self.latest["observation"] = obs
         return obs
+
+    def _rough_target(self, north: float, east: float, yaw: float) -> RoughTarget | None:
+        """The operator's rough target; for a policy that needs a prior at every step (FreqNav) and
+        an operator who gave no area, the current point of a search pattern (mission/search.py)."""
+        rough = self.spec.rough_target
+        if (rough is not None and rough.has_position) or not getattr(self.policy, "needs_prior", False):
+            return rough
+        if self._search is None:
+            bearing = math.radians(rough.bearing_deg) if rough is not None and rough.bearing_deg is not None \
+                else parse_compass(self.spec.instruction)
+            self._search = SearchPlan.start(north, east, yaw, bearing)
+            kind = "a sector sweep along the given bearing" if bearing is not None else "an expanding square"
+            self._event(f"no rough target given: the policy's prior follows {kind}")
+        before = self._search.visited
+        target = self._search.prior_target(north, east)
+        if self._search.visited != before:
+            self._event(f"search point {self._search.visited} reached; next ({target.north_m:.0f}, "
+                        f"{target.east_m:.0f}) m")
+        return target
 
     async def _ask_policy(self, obs: Observation) -> PolicyResult | None:
         """Ask with a deadline. Lockstep: inline (no sim time passes). Wall clock: in a worker thread;

@@ -13,7 +13,8 @@ Messages (client -> server):
             yaw_rad: float, altitude_m: float, step: int, want_heatmap: bool}
   health   {}                                    answered before and after the hello
 server -> client:
-  hello_ok {model: str, checkpoint_sha256: str, action_spec: {...}, image_size: [h, w], max_message_bytes}
+  hello_ok {model: str, checkpoint_sha256: str, action_spec: {...}, image_size: [h, w], max_message_bytes,
+            needs_prior?: bool (the model wants a direction prior every step: the app supplies a search pattern)}
   reset_ok {}
   result   {seq, capture_time_s, waypoint: [dx, dz, dyaw], stop_prob, grounded, confidence|None,
             bank|None, info: {...}, heatmap: {shape, data}|None,
@@ -124,7 +125,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
               "yaw_rad": _finite, "altitude_m": _finite, "step": _int, "want_heatmap": _bool},
     "health": {},
     "hello_ok": {"model": _text, "checkpoint_sha256": _text, "action_spec": _dict, "image_size": _size,
-                 "max_message_bytes": _int},
+                 "max_message_bytes": _int, "needs_prior?": _bool},
     "reset_ok": {},
     "result": {"seq": _int, "capture_time_s": _finite, "waypoint": _vec3, "stop_prob": _finite,
                "grounded": _bool, "confidence": _opt(_finite), "bank": _opt(_int), "info": _dict,

@@ -275,7 +275,10 @@ class CameraRig:
     then buildings, then trees.
     """
 
-    def __init__(self, world: World, cameras: dict[str, CameraModel] | None = None) -> None:
+    def __init__(self, world: World, cameras: dict[str, CameraModel] | None = None,
+                 ground_tint: tuple[float, float, float] | None = None) -> None:
+        """ground_tint: per-channel gains on the ground texture (domain randomisation for training
+        data: the same layouts under other soil, light and season colours); None = the style's own."""
         self.world = world
         self.cameras = dict(CAMERAS if cameras is None else cameras)
         self.boxes: list[WorldObject | Box] = [*world.objects, *world.buildings, *world.trees]
@@ -287,8 +290,13 @@ class CameraRig:
         self._arrays = _box_arrays(self.boxes)
         self._texture = ground_texture(world.seed, world.ground_style, world.extent_m, world.roads)
         pal = _STYLE_COLOURS[world.ground_style]
+        base = np.asarray(pal["base"], float)
+        if ground_tint is not None:
+            gains = np.asarray(ground_tint, np.float32).reshape(1, 1, 3)
+            self._texture = cv2.multiply(self._texture, gains, dtype=cv2.CV_8U)  # saturates at 255
+            base = np.minimum(base * gains.reshape(3), 255.0)
         self._sky = tuple(int(c) for c in pal["sky"])
-        haze = 0.6 * np.asarray(pal["sky"], float) + 0.4 * np.asarray(pal["base"], float)
+        haze = 0.6 * np.asarray(pal["sky"], float) + 0.4 * base
         self._haze = tuple(int(c) for c in haze)
         e = world.extent_m
         k = 1.0 / TEXTURE_RES_M

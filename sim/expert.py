@@ -84,33 +84,43 @@ class Expert:
 
     def step(self, position_ned: np.ndarray, yaw_rad: float) -> ExpertStep:
         """Next waypoint (clipped to the spec) and the stop flag for the current true state."""
-        spec = self.spec
         if self.target_ne is None:
             return ExpertStep(Waypoint(0.0, 0.0, 0.0), False, math.inf)
-        n, e, z = (float(c) for c in position_ned)
-        alt = -z
-        dn, de = self.target_ne[0] - n, self.target_ne[1] - e
-        dist = math.hypot(dn, de)
+        dist = math.hypot(self.target_ne[0] - float(position_ned[0]), self.target_ne[1] - float(position_ned[1]))
         if dist <= STOP_RADIUS_M:
             return ExpertStep(Waypoint(0.0, 0.0, 0.0), True, dist)
+        return ExpertStep(self._steer(position_ned, yaw_rad, self.target_ne, self.desired_altitude(dist)),
+                          False, dist)
 
+    def cruise_to(self, position_ned: np.ndarray, yaw_rad: float, point_ne: tuple[float, float]) -> ExpertStep:
+        """Toward a search point at cruise altitude (no descent, never a stop): the searching expert's
+        step before it has seen the target. distance_m stays the distance to the target."""
+        dist = math.inf if self.target_ne is None else math.hypot(self.target_ne[0] - float(position_ned[0]),
+                                                                  self.target_ne[1] - float(position_ned[1]))
+        return ExpertStep(self._steer(position_ned, yaw_rad, point_ne, self.cruise_alt_m), False, dist)
+
+    def _steer(self, position_ned: np.ndarray, yaw_rad: float, goal_ne: tuple[float, float],
+               alt_des: float) -> Waypoint:
+        spec = self.spec
+        n, e, z = (float(c) for c in position_ned)
+        alt = -z
+        dn, de = goal_ne[0] - n, goal_ne[1] - e
+        dist = math.hypot(dn, de)
         err = _wrap(math.atan2(de, dn) - yaw_rad)
         dyaw = min(max(err, -spec.dyaw_max), spec.dyaw_max)
         # Over the step the chord of the flown arc points at the mean heading yaw + dyaw / 2.
         residual = err - dyaw / 2
-        alt_des = self.desired_altitude(dist)
         if abs(residual) > MAX_TURN_WHILE_MOVING_RAD:
             chord = 0.0
         else:
             speed_frac = max(MIN_SPEED_FRACTION, min(1.0, dist / SLOW_RADIUS_M))
-            # Aim at the target's projection on the chord so the step never overshoots.
+            # Aim at the goal's projection on the chord so the step never overshoots.
             chord = min(spec.dx_max * speed_frac, dist * math.cos(residual))
             if alt < alt_des - LOW_ALT_MARGIN_M:
                 chord = min(chord, LOW_ALT_MAX_DX_M)
         dx = chord / _sinc(dyaw / 2)
         dz = alt - alt_des  # positive descends
-        dx, dz, dyaw = spec.clip(dx, dz, dyaw)
-        return ExpertStep(Waypoint(dx, dz, dyaw), False, dist)
+        return Waypoint(*spec.clip(dx, dz, dyaw))
 
 
 def integrate_waypoint(

@@ -88,7 +88,7 @@ def test_default_mission_lands_on_the_red_truck_through_mavsdk(tmp_path: Path) -
 
 def test_absent_target_ends_at_the_horizon_at_home_through_mavsdk(tmp_path: Path) -> None:
     proc = mission("land on the red truck", "--scenario", str(SCENARIO_DIR / "absent_target.json"),
-                   "--speed", str(SPEED), "--max-steps", "25", "--json", "--log-dir", str(tmp_path))
+                   "--policy", "baseline", "--speed", str(SPEED), "--max-steps", "25", "--json", "--log-dir", str(tmp_path))
     out_s, err = proc.communicate(timeout=240)
     assert proc.returncode == 1, err[-2000:]
     out = json.loads(out_s)

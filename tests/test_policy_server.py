@@ -30,6 +30,7 @@ class EchoServed:
 
     name = "echo"
     sha256 = "e" * 64
+    needs_prior = False
 
     def __init__(self, delay_s: float = 0.0, slow_steps: frozenset[int] = frozenset()) -> None:
         self.delay_s = delay_s

@@ -23,6 +23,7 @@ from flightapp.freqnav.inputs import history_vector
 from flightapp.freqnav.model import FreqNavModel
 from flightapp.freqnav.router import BANK_NAMES
 from flightapp.policy import Observation, PolicyResult
+from flightapp.workers import THREADS_ENV
 from mission.action import Waypoint
 
 
@@ -49,6 +50,8 @@ class Episode:
 class FreqNavPolicy:
     """Runs FreqNavModel.predict under inference_mode; keeps the previous action for h_t."""
 
+    needs_prior = True  # trained with a direction prior every step: the runner supplies a search pattern's
+
     def __init__(self, model: FreqNavModel, name: str = "freqnav", seed: int = 0, threads: int | None = None,
                  grounded_threshold: float | None = None) -> None:
         self._warm: set[str] = set()
@@ -57,8 +60,10 @@ class FreqNavPolicy:
         self.seed = seed
         self.threshold = model.config.grounded_threshold if grounded_threshold is None else grounded_threshold
         if model.device.type == "cpu":
-            # intra-op threads beyond the physical cores only add contention with the runner's own threads
-            torch.set_num_threads(threads or max(1, min(4, os.cpu_count() or 1)))
+            # intra-op threads beyond the physical cores only add contention with the runner's own threads;
+            # worker pools (collect, eval) share the cores out through THREADS_ENV
+            torch.set_num_threads(threads or int(os.environ.get(THREADS_ENV, "0")) or
+                                  max(1, min(4, os.cpu_count() or 1)))
         self._episode = Episode("")
         self._gen = torch.Generator(device=model.device)
         self.reset("")
