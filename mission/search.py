@@ -18,6 +18,7 @@ from mission.spec import RoughTarget
 
 SEARCH_LANE_M = 80.0  # spacing of the expanding square's legs (well inside the front camera's range)
 SEARCH_AREA_RADIUS_M = 40.0  # radius given with each search point (the prior's area, as in training)
+POINT_SPACING_M = 40.0  # search points along each leg: the vehicle is always about inside the current area
 POINT_REACHED_M = 25.0
 SQUARE_LEGS = 14
 
@@ -61,6 +62,19 @@ def sector_sweep(origin: tuple[float, float], bearing_rad: float) -> list[tuple[
     return [(origin[0] + a * u[0] + s * v[0], origin[1] + a * u[1] + s * v[1]) for a, s in legs]
 
 
+def densify(start: tuple[float, float], corners: list[tuple[float, float]],
+            spacing_m: float) -> list[tuple[float, float]]:
+    """The corners with points inserted along each leg (from start) at most spacing_m apart."""
+    points = []
+    prev = start
+    for corner in corners:
+        n = max(1, math.ceil(math.hypot(corner[0] - prev[0], corner[1] - prev[1]) / spacing_m))
+        points += [(prev[0] + (corner[0] - prev[0]) * k / n, prev[1] + (corner[1] - prev[1]) * k / n)
+                   for k in range(1, n + 1)]
+        prev = corner
+    return points
+
+
 @dataclass
 class SearchPlan:
     """The search points still to visit; `prior_target` gives the current one as a rough target."""
@@ -76,9 +90,10 @@ class SearchPlan:
               bearing_rad: float | None = None) -> SearchPlan:
         """A plan from where the vehicle is: a sector sweep along bearing_rad when one is known, else an
         expanding square whose first leg is along the vehicle's heading."""
-        if bearing_rad is not None:
-            return cls(sector_sweep((north_m, east_m), bearing_rad))
-        return cls(expanding_square((north_m, east_m), SEARCH_LANE_M, SQUARE_LEGS, yaw_rad))
+        here = (north_m, east_m)
+        corners = (sector_sweep(here, bearing_rad) if bearing_rad is not None
+                   else expanding_square(here, SEARCH_LANE_M, SQUARE_LEGS, yaw_rad))
+        return cls(densify(here, corners, POINT_SPACING_M))
 
     def prior_target(self, north_m: float, east_m: float) -> RoughTarget:
         """The current search point (advanced past every point already within reached_m); when all are
@@ -87,6 +102,7 @@ class SearchPlan:
             self.points.pop(0)
             self.visited += 1
         if not self.points:
-            self.points = expanding_square((north_m, east_m), self.lane_m, SQUARE_LEGS)
+            here = (north_m, east_m)
+            self.points = densify(here, expanding_square(here, self.lane_m, SQUARE_LEGS), POINT_SPACING_M)
         n, e = self.points[0]
         return RoughTarget(north_m=n, east_m=e, radius_m=self.radius_m)

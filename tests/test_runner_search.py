@@ -13,7 +13,7 @@ from flightapp.mcap_read import read_messages
 from flightapp.policy import Observation, PolicyResult
 from flightapp.runner import MissionRunner, RunnerConfig
 from mission.action import Waypoint
-from mission.search import SEARCH_LANE_M
+from mission.search import POINT_SPACING_M, SEARCH_LANE_M
 from mission.spec import MissionSpec, RoughTarget, Timeouts
 from sim.scenario import default_scenario
 from sim.sitl import scenario_vehicle_kwargs
@@ -57,8 +57,9 @@ def test_a_prior_needing_policy_flies_the_search_pattern_and_it_is_logged(tmp_pa
     finally:
         log.close()
     assert policy.priors and all(p is not None and p.distance_m is not None for p in policy.priors)
-    # First point: one lane ahead of the vehicle along its take-off heading (north here).
-    assert math.isclose(policy.priors[0].distance_m, SEARCH_LANE_M, abs_tol=3.0)
+    # First point: on the first leg, one lane long along the take-off heading (north here).
+    first = policy.priors[0]
+    assert abs(first.eta_rad) < 0.1 and 0.0 < first.distance_m <= min(SEARCH_LANE_M, POINT_SPACING_M) + 3.0
     observations = [m.data for m in read_messages(log.path, ["/observation"])]
     visited = [o["search_points_visited"] for o in observations]
     assert visited[-1] >= 1 and visited == sorted(visited)  # it reached the first corner and moved on
