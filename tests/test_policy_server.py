@@ -102,6 +102,7 @@ def test_round_trip_with_handshake_and_timing() -> None:
     with running(PerSessionServed("fixed")) as server:
         p = client(server)
         assert p.name == "fixed" and p.server is not None and p.server["image_size"] == [224, 224]
+        assert not p.needs_prior  # only a prior-trained model asks the app for a search pattern
         r = p.predict(obs())
         assert (r.waypoint.dx, r.waypoint.dz, r.waypoint.dyaw) == (4.0, 0.0, 0.0)
         remote = r.info["remote"]
@@ -123,6 +124,7 @@ def test_freqnav_served_matches_the_local_policy() -> None:
     with running(served) as server:
         p = client(server, want_heatmap=True)
         assert p.server["checkpoint_sha256"] == served.sha256 and len(served.sha256) == 64
+        assert p.needs_prior and local.needs_prior  # FreqNav: the runner supplies a search pattern
         for step in range(3):
             o = obs(step)
             # the server sees the JPEG the wire carries: compare against the local policy on the same pixels
