@@ -232,6 +232,8 @@ class MissionRunner:
         rough = self.spec.rough_target
         if (rough is not None and rough.has_position) or not getattr(self.policy, "needs_prior", False):
             return rough
+        if not all(math.isfinite(v) for v in (north, east, yaw)):
+            return None  # no prior is better than a wrong one (and a plan started here would be NaN)
         if self._search is None:
             bearing = math.radians(rough.bearing_deg) if rough is not None and rough.bearing_deg is not None \
                 else parse_compass(self.spec.instruction)
