@@ -59,14 +59,21 @@ class CollectJob:
     randomize: bool = False  # domain randomisation of the ground colours (CameraRig ground_tint)
 
 
+def scenario_area(scenario):  # type: ignore[no-untyped-def]
+    """The scenario's own rough target area as the mission's RoughTarget, or None when it has none."""
+    from mission.spec import RoughTarget
+
+    rt = scenario.rough_target
+    return None if rt is None else RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
+
+
 def rough_target_for(scenario, seed: int):  # type: ignore[no-untyped-def]
     """The direction prior every benchmark episode gets (TravelUAV gives one each step): the scenario's
     rough target if it has one, else a 40 m radius area whose centre is off the target by ~15 m."""
     from mission.spec import RoughTarget
 
     if scenario.rough_target is not None:
-        rt = scenario.rough_target
-        return RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
+        return scenario_area(scenario)
     world = scenario.world()
     if world.target is None:
         return None
@@ -108,7 +115,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         # As the mission flies when the operator gives no area: the scenario's own area if it has
         # one, else the runner's search pattern (mission/search.py); the expert follows the pattern
         # until the target is in view, then flies to it (and keeps to it: seen once is enough).
-        rough = rough_target_for(scenario, 0) if scenario.rough_target is not None else None
+        rough = scenario_area(scenario)
     norm = ActionNormalizer(tiny())
     learner = _learner(job.checkpoint) if job.checkpoint and job.beta < 1.0 else None
 
@@ -131,8 +138,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
                 search = SearchPlan.start(float(pos[0]), float(pos[1]), yaw, parse_compass(scenario.instruction))
             area = search.prior_target(float(pos[0]), float(pos[1]))
             acquired = acquired or pixels >= ACQUIRE_PX
-        searching = area is not None and search is not None and not acquired
-        point = (area.north_m, area.east_m) if searching and area is not None else None
+        point = (area.north_m, area.east_m) if search is not None and area is not None and not acquired else None
         label = expert.cruise_to(pos, yaw, point) if point is not None else expert.step(pos, yaw)
         prior = direction_prior(float(pos[0]), float(pos[1]), yaw, area)
         obs = Observation(t, float(t), front, down, scenario.instruction, prior, pos.copy(), vel.copy(), yaw,

@@ -63,10 +63,10 @@ def _policy(name: str, scenario, checkpoint: str | None):  # type: ignore[no-unt
 def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     """Fly one episode in lockstep and return its metrics inputs (plain types, for pickling)."""
     from flightapp.cameras import SimCameraSource
-    from flightapp.collect import rough_target_for
+    from flightapp.collect import rough_target_for, scenario_area
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
-    from mission.spec import MissionSpec, RoughTarget, Timeouts
+    from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.sitl import scenario_vehicle_kwargs
     from sim.vehicle import SimVehicle
@@ -74,11 +74,8 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     scenario = episode_scenario(ep.split, ep.index)
     world = scenario.world()
     sim = SimVehicle(seed=ep.index, **scenario_vehicle_kwargs(scenario))
-    if ep.prior == "benchmark":
-        rough = rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index)
-    else:
-        rt = scenario.rough_target
-        rough = None if rt is None else RoughTarget(north_m=rt.north_m, east_m=rt.east_m, radius_m=rt.radius_m)
+    rough = (rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index) if ep.prior == "benchmark"
+             else scenario_area(scenario))
     spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps))
     policy = _policy(ep.policy, scenario, ep.checkpoint)
     runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,

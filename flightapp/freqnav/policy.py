@@ -50,7 +50,7 @@ class Episode:
 class FreqNavPolicy:
     """Runs FreqNavModel.predict under inference_mode; keeps the previous action for h_t."""
 
-    needs_prior = True  # trained with a direction prior every step: the runner supplies a search pattern's
+    needs_prior = True  # trained with a direction prior every step: without an area the runner gives a search pattern's
 
     def __init__(self, model: FreqNavModel, name: str = "freqnav", seed: int = 0, threads: int | None = None,
                  grounded_threshold: float | None = None) -> None:
