@@ -99,6 +99,45 @@ class MissionResult:
     deadline_misses: int = 0
 
 
+@dataclass(frozen=True)
+class StepTrack:
+    """One step's waypoint as a reference moving at constant speed from the capture pose to the
+    endpoint over the period, tracked with feed-forward plus a proportional correction.
+
+    Why not "fly to the endpoint by the end of the period": that law brakes to near zero before every
+    replan and jumps back to cruise after it, a 5 -> 0.5 -> 5 m/s jerk each second that pitches the
+    airframe by 20 deg and throws every camera-based range estimate. Here the commanded velocity
+    stays at the waypoint's own speed through the end of the step (and the replanning gap, where the
+    autopilot holds the last setpoint), so consecutive steps join up."""
+
+    start_ned: np.ndarray
+    velocity_ned: np.ndarray  # the waypoint's displacement per period
+    start_yaw: float
+    yaw_rate: float
+    start_s: float  # clock time of the capture the waypoint is anchored to
+    period_s: float
+
+    POSITION_GAIN = 1.0  # 1/s: the correction toward the moving reference
+    YAW_GAIN = 1.5
+
+    @staticmethod
+    def toward(obs: Observation, waypoint: Waypoint, period_s: float) -> StepTrack:
+        end, _ = waypoint_endpoint(tuple(obs.position_ned), obs.yaw_rad, waypoint)
+        start = np.asarray(obs.position_ned, dtype=float)
+        # dyaw unwrapped: a 40 deg turn stays a 40 deg turn
+        return StepTrack(start, (np.array(end) - start) / period_s, obs.yaw_rad, waypoint.dyaw / period_s,
+                         obs.capture_time_s, period_s)
+
+    def setpoint(self, now_s: float, tel: Telemetry) -> Setpoint:
+        """The body-frame velocity/yaw-rate setpoint at clock time `now_s`."""
+        t = min(max(now_s - self.start_s, 0.0), self.period_s)
+        ref = self.start_ned + self.velocity_ned * t
+        v_ned = self.velocity_ned + self.POSITION_GAIN * (ref - tel.position_ned)
+        yaw_rate = self.yaw_rate + self.YAW_GAIN * wrap_pi(self.start_yaw + self.yaw_rate * t - tel.yaw_rad)
+        c, s = math.cos(tel.yaw_rad), math.sin(tel.yaw_rad)
+        return Setpoint(c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], float(v_ned[2]), yaw_rate)
+
+
 class MissionRunner:
     """Flies one mission with one policy on one vehicle; `run()` returns when the mission is decided."""
 
@@ -402,26 +441,16 @@ class MissionRunner:
             return
         dt = 1.0 / self.config.setpoint_hz
         n = max(1, round(period / dt))
-        target = target_yaw = None
+        track: StepTrack | None = None
         if waypoint is not None and obs is not None:
-            end, _ = waypoint_endpoint(tuple(obs.position_ned), obs.yaw_rad, waypoint)
-            target = np.array(end)
-            target_yaw = obs.yaw_rad + waypoint.dyaw  # unwrapped: a 40 deg turn stays a 40 deg turn
-        t_end = self.clock.now() + period
+            track = StepTrack.toward(obs, waypoint, period)
         for _ in range(n):
             tel = self.vehicle.telemetry()
             self._track(tel)
             if self._pilot_took_over(tel) or self.operator.has_pending:
                 await self.clock.sleep(dt)  # the next replanning step handles it right away
                 return
-            if target is None or target_yaw is None:
-                sp = Setpoint.hover()
-            else:
-                remaining = max(t_end - self.clock.now(), 0.3)
-                v_ned = (target - tel.position_ned) / remaining
-                yaw_rate = wrap_pi(target_yaw - tel.yaw_rad) / remaining
-                c, s = math.cos(tel.yaw_rad), math.sin(tel.yaw_rad)
-                sp = Setpoint(c * v_ned[0] + s * v_ned[1], -s * v_ned[0] + c * v_ned[1], float(v_ned[2]), yaw_rate)
+            sp = Setpoint.hover() if track is None else track.setpoint(self.clock.now(), tel)
             verdict = self._check(sp, tel)
             sent = verdict.setpoint_sent
             await self.vehicle.set_velocity_body(sent.forward_m_s, sent.right_m_s, sent.down_m_s,
