@@ -31,17 +31,25 @@ class ShardDataset:
     ``stop_radius_m`` > 0 widens the stop label to every sample within that horizontal distance of
     the target (shards with ``target_distance``): the expert stops at 3 m, but a stop anywhere inside
     the 20 m success radius succeeds, and one positive per episode is too sparse for a small model.
+
+    ``negatives`` > 0 turns that share of each batch into absent-target negatives: the instruction
+    names a colour-category pair that exists nowhere in the episode's world (rebuilt from the
+    collection seed), so target-visible and stop are 0 and there is no heatmap target; the action
+    (unknown for such a target) is left out of the flow loss. Without them the model learns that the
+    object of the named category in view is the target, whatever its colour.
     """
 
-    def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0) -> None:
+    def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0, negatives: float = 0.0) -> None:
         dirs = [Path(d) for d in (directories if isinstance(directories, list) else [directories])]
-        shards = [s for d in dirs for s in sorted(d.glob("shard-*.npz"))]
+        shards = [(d, s) for d in dirs for s in sorted(d.glob("shard-*.npz"))]
         if not shards:
             raise UserError(f"no shard-*.npz in {', '.join(map(str, dirs))} (run flightapp collect first)")
+        self.negatives = negatives
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
-        for path in shards:
+        splits: list[str] = []
+        for d, path in shards:
             with np.load(path, allow_pickle=False) as z:
                 for view, store in (("front", self._front), ("down", self._down)):
                     data, off = z[f"{view}_jpeg"], z[f"{view}_offsets"]
@@ -49,9 +57,13 @@ class ShardDataset:
                 for key in ("instruction", "state", "history", "action", "stop", "heatmap", "target_visible"):
                     arrays.setdefault(key, []).append(z[key])
                 n = len(z["stop"])
+                arrays.setdefault("episode", []).append(z["episode"] if "episode" in z.files else np.full(n, -1))
                 dist = z["target_distance"] if "target_distance" in z.files else np.full(n, np.inf, np.float32)
                 arrays.setdefault("target_distance", []).append(dist)
+                splits.extend([_collected_split(d)] * n)
         self.arrays = {k: np.concatenate(v) for k, v in arrays.items()}
+        self._split = splits
+        self._worlds: dict[tuple[str, int], Any] = {}
         if stop_radius_m > 0:
             near = self.arrays["target_distance"] <= stop_radius_m
             self.arrays["stop"] = np.maximum(self.arrays["stop"], near.astype(np.float32))
@@ -60,8 +72,25 @@ class ShardDataset:
     def __len__(self) -> int:
         return self.size
 
-    def batch(self, idx: np.ndarray) -> dict[str, Any]:
+    def _world(self, i: int):  # type: ignore[no-untyped-def]
+        """Sample i's world (None when its collection seed does not give back its instruction)."""
+        from flightapp.collect import COLLECT_SEED_BASE
+        from sim.scenario import random_scenario
+
+        key = (self._split[i], int(self.arrays["episode"][i]))
+        if key[1] < 0:
+            return None
+        if key not in self._worlds:
+            scenario = random_scenario(COLLECT_SEED_BASE[key[0]] + key[1], key[0])
+            ok = scenario.instruction == str(self.arrays["instruction"][i])
+            self._worlds[key] = scenario.world() if ok else None
+        return self._worlds[key]
+
+    def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, Any]:
+        """Decoded samples idx; with `rng` and `negatives` > 0, some become absent-target negatives."""
         import cv2
+
+        from sim.scenario import absent_target_instruction
 
         def decode(buf: bytes) -> np.ndarray:
             bgr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
@@ -73,8 +102,30 @@ class ShardDataset:
             "instruction": [str(s) for s in self.arrays["instruction"][idx]],
         }
         for key in ("state", "history", "action", "stop", "heatmap", "target_visible"):
-            out[key] = self.arrays[key][idx]
+            out[key] = self.arrays[key][idx].copy()
+        if rng is not None and self.negatives > 0:
+            negative = np.zeros(len(idx), dtype=bool)
+            for j, i in enumerate(idx):
+                if rng.uniform() >= self.negatives or (world := self._world(int(i))) is None:
+                    continue
+                swapped = absent_target_instruction(out["instruction"][j], world, self._split[int(i)], rng)
+                if swapped is not None:
+                    out["instruction"][j], negative[j] = swapped, True
+            out["stop"][negative] = 0.0
+            out["target_visible"][negative] = 0.0
+            out["heatmap"][negative] = 0.0  # no target to point at: heatmap_loss skips these
+            out["negative"] = negative
         return out
+
+
+def _collected_split(directory: Path) -> str:
+    """The split a `flightapp collect` directory was collected from (its meta.json), "seen" if unrecorded."""
+    meta = directory / "meta.json"
+    runs = json.loads(meta.read_text()).get("runs", []) if meta.exists() else []
+    found = {r.get("split", "seen") for r in runs} or {"seen"}
+    if len(found) > 1:
+        raise UserError(f"{directory} mixes splits {sorted(found)}: collect each split into its own directory")
+    return found.pop()
 
 
 @dataclass
@@ -95,6 +146,7 @@ class TrainArgs:
     stop_after: int | None = None  # steps this invocation; then save and exit (--resume continues)
     init: Path | None = None  # fine-tune from this checkpoint's weights and config (e.g. after DAgger)
     stop_radius_m: float = 0.0  # widen the stop label (ShardDataset)
+    negatives: float = 0.0  # share of absent-target negatives per batch (ShardDataset)
 
 
 def _dist():  # type: ignore[no-untyped-def]
@@ -120,7 +172,7 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    data = ShardDataset(args.data, args.stop_radius_m)
+    data = ShardDataset(args.data, args.stop_radius_m, args.negatives)
     out = args.out
     state_path = out / "train_state.json"
     if args.resume and state_path.exists():
@@ -160,7 +212,7 @@ def train(args: TrainArgs) -> Path:
             idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world)
             # Noise (Gumbel, flow time, eps) is a function of (seed, stage, step, rank) too: resumes are exact.
             torch.manual_seed(((args.seed * 7 + stage) * 1_000_003 + state["step"]) * 16 + rank)
-            batch = data.batch(idx)
+            batch = data.batch(idx, np.random.default_rng([args.seed, stage, state["step"], rank]))
             # Under DDP the gradient all-reduce hooks into the wrapper's forward (= forward_train).
             losses = net(batch) if distributed else model.forward_train(batch)
             opt.zero_grad(set_to_none=True)
@@ -251,6 +303,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--init", help="fine-tune from this checkpoint (its config, e.g. routed, is kept)")
     p.add_argument("--stop-radius", type=float, default=0.0,
                    help="also label stop within this horizontal distance of the target (m; 0 = expert's)")
+    p.add_argument("--negatives", type=float, default=0.0,
+                   help="share of each batch turned into absent-target negatives (0..0.9; see ShardDataset)")
     p.add_argument("--out", default="runs/freqnav-tiny", help="checkpoint directory")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--unrouted", action="store_true", help="the ablation: all 128 visual tokens")
@@ -269,9 +323,11 @@ def main(argv: list[str]) -> int:
         raise UserError("bad training arguments")
     if not 0 <= a.stop_radius < 20:
         raise UserError("--stop-radius must be in [0, 20) m (the success radius)")
+    if not 0 <= a.negatives <= 0.9:
+        raise UserError("--negatives must be in [0, 0.9]")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
-                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius)
+                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -419,6 +419,25 @@ def make_instruction(
     return t.format(colour=colour, category=category, direction=direction)
 
 
+def absent_target_instruction(instruction: str, world: World, split: str, rng: np.random.Generator) -> str | None:
+    """The instruction with its target swapped for a colour-category pair that exists nowhere in the
+    world (same category, other colour; or same colour, other category: the hard cases), or None
+    when no such swap is possible. Training negatives: whatever is in view, the named object is not."""
+    colour, category = parse_target(instruction)
+    if colour is None or category is None:
+        return None
+    present = {(o.colour, o.category) for o in world.objects}
+    spec = SPLITS[split]
+    swaps = [(c, category) for c in spec["colours"] if c != colour] + \
+            [(colour, k) for k in spec["categories"] if k != category]
+    swaps = [s for s in swaps if s not in present]
+    if not swaps:
+        return None
+    c, k = swaps[int(rng.integers(len(swaps)))]
+    out = re.sub(rf"\b{colour}\b", c, instruction, count=1)
+    return re.sub(rf"\b{category}\b", k, out, count=1)
+
+
 def random_scenario(rng_or_seed: np.random.Generator | int, split: str = "seen") -> Scenario:
     """A random scenario of a TravelUAV-like split: "seen", "unseen-object" or "unseen-map".
 

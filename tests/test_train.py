@@ -46,6 +46,50 @@ def test_stop_radius_widens_the_stop_label_to_the_samples_near_the_target(datase
     assert np.all(dist[plain.arrays["stop"] == 1] <= 3.0 + 1e-4)
 
 
+def test_absent_target_negatives_name_nothing_in_the_world_and_carry_no_target(dataset: Path) -> None:
+    from flightapp.collect import COLLECT_SEED_BASE
+    from sim.scenario import parse_target, random_scenario
+
+    data = ShardDataset([dataset], negatives=0.9)
+    idx = np.arange(len(data))
+    plain = data.batch(idx)
+    b = data.batch(idx, np.random.default_rng(0))
+    neg = b["negative"]
+    assert 0.6 < neg.mean() < 1.0 and "negative" not in plain  # no rng: the plain samples
+    for j in np.nonzero(neg)[0]:
+        world = random_scenario(COLLECT_SEED_BASE["seen"] + int(data.arrays["episode"][j]), "seen").world()
+        (c0, k0), (c1, k1) = parse_target(plain["instruction"][j]), parse_target(b["instruction"][j])
+        assert (c1, k1) not in {(o.colour, o.category) for o in world.objects}
+        assert (c1 == c0) != (k1 == k0)  # one attribute swapped: the hard negatives
+    assert not b["stop"][neg].any() and not b["target_visible"][neg].any() and not b["heatmap"][neg].any()
+    keep = ~neg
+    for key in ("stop", "target_visible", "heatmap", "action"):
+        assert np.array_equal(b[key][keep], plain[key][keep])
+    assert [b["instruction"][j] for j in np.nonzero(keep)[0]] == [plain["instruction"][j] for j in np.nonzero(keep)[0]]
+
+
+def test_negatives_are_left_out_of_the_flow_loss(dataset: Path) -> None:
+    import torch
+
+    from flightapp.freqnav.config import tiny
+    from flightapp.freqnav.model import FreqNavModel
+
+    data = ShardDataset([dataset], negatives=0.5)
+    b = data.batch(np.arange(8), np.random.default_rng(1))
+    assert 0 < b["negative"].sum() < 8
+    model = FreqNavModel(tiny()).eval()
+    moved = {**b, "action": b["action"].copy()}
+    moved["action"][b["negative"]] += 3.0  # an action no negative should be scored on
+
+    def flow(batch: dict) -> float:
+        torch.manual_seed(0)
+        return float(model.forward_train(batch)["flow"])
+
+    assert flow(moved) == pytest.approx(flow(b), rel=1e-6)
+    moved["action"][~b["negative"]] += 3.0
+    assert flow(moved) != pytest.approx(flow(b), rel=1e-3)
+
+
 def test_fine_tuning_starts_from_the_init_checkpoint(dataset: Path, tmp_path: Path) -> None:
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, routed=False, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1))

@@ -131,14 +131,18 @@ class ActionHead(nn.Module):
         shift, scale = self.final_ada(c).chunk(2, dim=-1)
         return self.x_out(modulate(self.final_norm(h), shift, scale))
 
-    def loss(self, ctx: Tensor, actions: Tensor) -> Tensor:
-        """Flow-matching MSE for normalised expert actions (B, K, 3)."""
+    def loss(self, ctx: Tensor, actions: Tensor, keep: Tensor | None = None) -> Tensor:
+        """Flow-matching MSE for normalised expert actions (B, K, 3), over the samples `keep` marks (all by default)."""
         a = actions.to(ctx.dtype)
         eps = torch.randn_like(a)
         tau = torch.rand(a.shape[0], device=a.device, dtype=a.dtype) * (1 - 2 * self.eps) + self.eps
         x = (1 - tau[:, None, None]) * eps + tau[:, None, None] * a
         v = self.velocity(x, tau, self.context_kv(ctx))
-        return F.mse_loss(v.float(), (a - eps).float())
+        per_sample = ((v.float() - (a - eps).float()) ** 2).mean(dim=(1, 2))
+        if keep is None:
+            return per_sample.mean()
+        w = keep.to(per_sample.dtype)
+        return (per_sample * w).sum() / w.sum().clamp_min(1.0)
 
     @torch.no_grad()
     def sample(self, ctx: Tensor, steps: int | None = None, generator: torch.Generator | None = None) -> Tensor:

@@ -134,7 +134,9 @@ class FreqNavModel(nn.Module):
         with torch.no_grad() if self.stage == 1 else contextlib.nullcontext():
             # the context projection belongs to the action head, so it trains in stages 0 and 2
             ctx = self.action_head.context(per.q_states, batch["state"], batch["history"])
-            flow = self.action_head.loss(ctx, self._actions_normalised(batch))
+            # absent-target negatives (ShardDataset) have no expert action for the named target
+            keep = batch["negative"] < 0.5 if "negative" in batch else None
+            flow = self.action_head.loss(ctx, self._actions_normalised(batch), keep)
             pos_w = torch.tensor(cfg.stop_pos_weight, device=ctx.device)
             stop = F.binary_cross_entropy_with_logits(self.action_head.stop_logit(ctx), batch["stop"].float(),
                                                       pos_weight=pos_w)
