@@ -80,7 +80,7 @@ def wait_state(ctl: ControlClient, pred, timeout_s: float, what: str) -> dict:  
 def test_default_mission_lands_on_the_red_truck_through_mavsdk(tmp_path: Path) -> None:
     proc = mission("land on the red truck", "--speed", "2", "--json", "--log-dir", str(tmp_path))
     out_s, err = proc.communicate(timeout=360)
-    assert proc.returncode == 0, err[-2000:]
+    assert proc.returncode == 0, out_s[-1500:] + err[-1500:]  # the outcome JSON says why a flight failed
     out = json.loads(out_s)
     assert out["success"] and out["landed"] and out["distance_to_target_m"] <= 20.0, out
     assert inspect(Path(out["log_path"])).finalised

@@ -74,7 +74,7 @@ def test_server_killed_mid_flight_hover_then_reconnect_and_land(tmp_path: Path, 
     finally:
         app.kill()
         server.kill()
-    assert app.returncode == 0, err[-2000:]
+    assert app.returncode == 0, out_s[-1500:] + err[-1500:]  # the outcome JSON says why a flight failed
     out = json.loads(out_s)
     assert out["success"] and out["distance_to_target_m"] <= 20.0, out
     log = Path(out["log_path"])
