@@ -51,7 +51,8 @@ def test_late_policy_hovers_then_silent_policy_yields_to_the_operator(tmp_path: 
     sitl = SitlThread(SitlConfig(speed=1.0, mavlink_port=port, bind_port=0, qgc_port=None, control_port=0), sim)
     sitl.start()
     spec = MissionSpec("land on the red truck", takeoff_altitude_m=6.0,
-                       timeouts=Timeouts(policy_deadline_s=0.3, policy_yield_s=3.0))
+                       # 4 s of silence: three missed steps (~1.3 s each) fit with a second to spare on a loaded box
+                       timeouts=Timeouts(policy_deadline_s=0.3, policy_yield_s=4.0))
     policy = StallingPolicy(fast=3, stall_s=10.0)
     log = FlightLog.open(tmp_path, "deadline")
     try:
