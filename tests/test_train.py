@@ -83,7 +83,7 @@ def test_negatives_are_left_out_of_the_flow_loss(dataset: Path) -> None:
 
     def flow(batch: dict) -> float:
         torch.manual_seed(0)
-        return float(model.forward_train(batch)["flow"])
+        return float(model.forward_train(batch)["flow"].detach())
 
     assert flow(moved) == pytest.approx(flow(b), rel=1e-6)
     moved["action"][~b["negative"]] += 3.0
