@@ -51,3 +51,33 @@ def test_a_turn_is_spread_over_the_step_and_corrected_by_the_heading_error() -> 
     assert late.yaw_rate_rad_s > on.yaw_rate_rad_s
     # hovering in place: no translation for a pure turn
     assert abs(on.forward_m_s) < 1e-9 and abs(on.right_m_s) < 1e-9
+
+
+def test_the_lockstep_red_truck_flight_does_not_pitch_back_and_forth_every_step(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    # The braking law this replaced pitched the airframe 0-27 deg every second in cruise (tilt p95
+    # 22 deg on this flight, forward setpoint 5 -> 0.5 -> 5 m/s around each replan); now p95 ~11 deg.
+    import contextlib
+    import io
+    import json
+    from pathlib import Path
+
+    from flightapp.mcap_read import read_messages
+    from flightapp.mission_cli import main
+
+    with contextlib.redirect_stdout(io.StringIO()) as buf:
+        rc = main(["land on the red truck", "--lockstep", "--policy", "baseline", "--log-dir", str(tmp_path), "--json"])
+    out = json.loads(buf.getvalue().strip().splitlines()[-1])
+    assert rc == 0 and out["success"], out
+    phase, tilts, forward = None, [], []
+    for m in read_messages(Path(out["log_path"]), ["/vehicle/state", "/vehicle/pose", "/setpoint"]):
+        if m.topic == "/vehicle/state":
+            phase = m.data["phase"]
+        elif phase in ("search", "reach") and m.topic == "/setpoint":
+            forward.append(m.data["sent"]["forward_m_s"])
+        elif phase in ("search", "reach"):
+            q = m.data.pose.orientation
+            tilts.append(math.degrees(math.acos(min(1.0, 1 - 2 * (q.x * q.x + q.y * q.y)))))
+    assert len(tilts) > 100 and len(forward) > 100
+    assert float(np.percentile(tilts, 95)) < 15.0
+    jumps = np.abs(np.diff(forward))
+    assert float(jumps.mean()) < 0.15 and float(jumps.max()) < 3.0  # was 0.38 and 4.7 m/s
