@@ -52,6 +52,12 @@ def _cmd_train(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_probe(argv: list[str]) -> int:
+    from flightapp.grounding_probe import main
+
+    return main(argv)
+
+
 def _cmd_review(argv: list[str]) -> int:
     from flightapp.review import main
 
@@ -87,6 +93,7 @@ COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "collect": (_cmd_collect, "expert demonstrations (noise injection, DAgger) for training"),
     "train": (_cmd_train, "train FreqNav (stage 1 perception, stage 2 DiT + stop), resumable, torchrun-able"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
+    "probe": (_cmd_probe, "open-loop check: does FreqNav ground the described object or only its category"),
     "serve": (_cmd_serve, "serve a policy to vehicles over the network (websockets + msgpack)"),
     "faults": (_cmd_faults, "fault-injection matrix: one short mission per fault, expected vs observed"),
     "monitor": (_cmd_monitor, "terminal dashboard attached to a running mission (--monitor-port)"),

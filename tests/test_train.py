@@ -90,6 +90,28 @@ def test_negatives_are_left_out_of_the_flow_loss(dataset: Path) -> None:
     assert flow(moved) != pytest.approx(flow(b), rel=1e-3)
 
 
+def test_probe_shows_both_passes_on_the_same_samples_and_the_cli_prints_them(dataset: Path) -> None:
+    import contextlib
+    import io
+
+    from flightapp.grounding_probe import main, probe
+    from flightapp.policies import SHIPPED_CHECKPOINTS
+
+    true, swapped, n = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12)
+    assert 0 < n <= 12
+    for r in (true, swapped):
+        assert 0.0 <= r.grounded_above <= 1.0 and 0.0 <= r.grounded_mean <= 1.0 and 0.0 <= r.stop_above <= 1.0
+    # the two passes differ only in the instruction, so a text-blind model would score them equally;
+    # the shipped model is not entirely text-blind: its mean grounded probability moves
+    assert true.grounded_mean != swapped.grounded_mean
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["--data", str(dataset), "--samples", "12"]) == 0
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith(f"{n} visible-target samples") and lines[2].startswith("true")
+    assert lines[3].startswith("absent target")
+
+
 def test_fine_tuning_starts_from_the_init_checkpoint(dataset: Path, tmp_path: Path) -> None:
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, routed=False, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1))

@@ -1,0 +1,88 @@
+"""`flightapp probe`: does a FreqNav checkpoint ground the described object, or only its category?
+
+Open loop, on `flightapp collect` shards: the same visible-target samples are shown twice, once with
+their own instruction and once with it swapped for a colour-category pair that exists nowhere in the
+episode's world (the absent-target negatives of `flightapp train --negatives`). A model that reads
+the description says "grounded" and "stop" far less often on the second pass; one that grounds only
+the category in view says both equally often.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightapp.errors import UserError
+
+
+@dataclass(frozen=True)
+class HeadRates:
+    """Share of samples on which a head's probability is above 0.5, and its mean."""
+
+    grounded_above: float
+    grounded_mean: float
+    stop_above: float
+
+
+def _rates(model, batch: dict) -> HeadRates:  # type: ignore[no-untyped-def]
+    pred = model.predict(batch)
+    g, s = pred.grounded_prob.float().cpu().numpy(), pred.stop_prob.float().cpu().numpy()
+    return HeadRates(float((g > 0.5).mean()), float(g.mean()), float((s > 0.5).mean()))
+
+
+def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
+          batch_size: int = 32) -> tuple[HeadRates, HeadRates, int]:
+    """(rates with the true instruction, rates with the absent-target one, samples used)."""
+    from flightapp.freqnav.checkpoint import load_checkpoint
+    from flightapp.train import ShardDataset
+
+    ds = ShardDataset(data, negatives=1.0)
+    model = load_checkpoint(checkpoint)
+    visible = np.nonzero(ds.arrays["target_visible"] > 0.5)[0]
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(visible, min(samples, len(visible)), replace=False)
+    true_parts, swapped_parts = [], []
+    for start in range(0, len(idx), batch_size):
+        chunk = idx[start:start + batch_size]
+        swapped = ds.batch(chunk, rng)
+        keep = swapped["negative"]  # only samples whose world allows a swap, in both passes
+        if not keep.any():
+            continue
+        plain = ds.batch(chunk[keep])
+        swapped = {k: (v[keep] if isinstance(v, np.ndarray) else [x for x, m in zip(v, keep) if m])
+                   for k, v in swapped.items() if k != "negative"}
+        true_parts.append((int(keep.sum()), _rates(model, plain)))
+        swapped_parts.append((int(keep.sum()), _rates(model, swapped)))
+    n = sum(k for k, _ in true_parts)
+    if n == 0:
+        raise UserError("no visible-target sample whose world allows an absent-target instruction")
+    return _mean(true_parts, n), _mean(swapped_parts, n), n
+
+
+def _mean(parts: list[tuple[int, HeadRates]], n: int) -> HeadRates:
+    return HeadRates(*(sum(k * getattr(r, f) for k, r in parts) / n
+                       for f in ("grounded_above", "grounded_mean", "stop_above")))
+
+
+def main(argv: list[str]) -> int:
+    from flightapp.policies import SHIPPED_CHECKPOINTS
+
+    p = argparse.ArgumentParser(prog="flightapp probe", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINTS["freqnav"]),
+                   help="FreqNav checkpoint directory (default: the shipped routed one)")
+    p.add_argument("--data", nargs="+", required=True, help="dataset directories from flightapp collect")
+    p.add_argument("--samples", type=int, default=96, help="visible-target samples to probe")
+    p.add_argument("--seed", type=int, default=1)
+    a = p.parse_args(argv)
+    if a.samples < 1:
+        raise UserError("--samples must be at least 1")
+    true, swapped, n = probe(Path(a.checkpoint), [Path(d) for d in a.data], a.samples, a.seed)
+    print(f"{n} visible-target samples, {a.checkpoint}")
+    print("instruction        grounded>0.5  grounded mean  stop>0.5")
+    for name, r in (("true", true), ("absent target", swapped)):
+        print(f"{name:<18} {100 * r.grounded_above:>11.1f}%  {r.grounded_mean:>13.2f}  {100 * r.stop_above:>7.1f}%")
+    return 0
