@@ -48,6 +48,7 @@ class ShardDataset:
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
+        split_of = {d: _collected_split(d) for d in dirs}
         splits: list[str] = []
         for d, path in shards:
             with np.load(path, allow_pickle=False) as z:
@@ -60,7 +61,7 @@ class ShardDataset:
                 arrays.setdefault("episode", []).append(z["episode"] if "episode" in z.files else np.full(n, -1))
                 dist = z["target_distance"] if "target_distance" in z.files else np.full(n, np.inf, np.float32)
                 arrays.setdefault("target_distance", []).append(dist)
-                splits.extend([_collected_split(d)] * n)
+                splits.extend([split_of[d]] * n)
         self.arrays = {k: np.concatenate(v) for k, v in arrays.items()}
         self._split = splits
         self._worlds: dict[tuple[str, int], Any] = {}
@@ -90,8 +91,6 @@ class ShardDataset:
         """Decoded samples idx; with `rng` and `negatives` > 0, some become absent-target negatives."""
         import cv2
 
-        from sim.scenario import absent_target_instruction
-
         def decode(buf: bytes) -> np.ndarray:
             bgr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
             return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -104,6 +103,8 @@ class ShardDataset:
         for key in ("state", "history", "action", "stop", "heatmap", "target_visible"):
             out[key] = self.arrays[key][idx].copy()
         if rng is not None and self.negatives > 0:
+            from sim.scenario import absent_target_instruction
+
             negative = np.zeros(len(idx), dtype=bool)
             for j, i in enumerate(idx):
                 if rng.uniform() >= self.negatives or (world := self._world(int(i))) is None:
