@@ -20,6 +20,9 @@ and shards `shard-NNNNN.npz` (numpy, no pickle) with, for N samples:
   target_visible          float32 (N,)      target pixels visible in either view
   target_distance         float32 (N,)      horizontal distance to the target, m (inf: no target);
                                              optional (older shards lack it)
+  target_mask             float32 (N, 16, 8) 1 where a cell of the stacked views (front on top, 8x8
+                                             cells of 28 px each) shows the target; optional (older
+                                             shards lack it)
   episode, step           int32 (N,)
 """
 
@@ -91,7 +94,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     import torch
 
     from flightapp.freqnav.config import tiny
-    from flightapp.freqnav.grounding import heatmap_target
+    from flightapp.freqnav.grounding import heatmap_target, target_mask_grid
     from flightapp.freqnav.inputs import ActionNormalizer, history_vector
     from flightapp.mcap_log import encode_jpeg
     from flightapp.policy import Observation
@@ -124,14 +127,16 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     prev = np.zeros(3, dtype=np.float32)
     vel = np.zeros(3)
     out: dict[str, list[Any]] = {k: [] for k in ("front", "down", "instruction", "state", "history", "action",
-                                                 "stop", "heatmap", "target_visible", "target_distance", "step")}
+                                                 "stop", "heatmap", "target_visible", "target_distance", "target_mask",
+                                                 "step")}
     acquired = False
     for t in range(job.max_steps):
         speed = float(np.linalg.norm(vel[:2]))
         q = euler_to_quat(float(rng.normal(0, math.radians(2.5))),
                           float(rng.normal(-math.radians(1.5) * speed, math.radians(2.5))), yaw)
         front, down = rig.render(pos, q)
-        pixels = sum(rig.target_visible_pixels(pos, q)) if world.target is not None else 0
+        masks = rig.target_masks(pos, q)
+        pixels = int(masks[0].sum() + masks[1].sum()) if world.target is not None else 0
         area = rough
         if job.search and rough is None:
             if search is None:
@@ -166,6 +171,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         out["heatmap"].append(heatmap_target(uv_f, uv_d))
         out["target_visible"].append(1.0 if visible else 0.0)
         out["target_distance"].append(label.distance_m)
+        out["target_mask"].append(target_mask_grid(*masks))
         out["step"].append(t)
         if label.stop:
             break
@@ -194,6 +200,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         "heatmap": np.stack(out["heatmap"]).astype(np.float32),
         "target_visible": np.array(out["target_visible"], dtype=np.float32),
         "target_distance": np.array(out["target_distance"], dtype=np.float32),
+        "target_mask": np.stack(out["target_mask"]).astype(np.float32),
         "episode": np.full(n, job.index, dtype=np.int32),
         "step": np.array(out["step"], dtype=np.int32),
     }

@@ -61,6 +61,9 @@ class ShardDataset:
                 arrays.setdefault("episode", []).append(z["episode"] if "episode" in z.files else np.full(n, -1))
                 dist = z["target_distance"] if "target_distance" in z.files else np.full(n, np.inf, np.float32)
                 arrays.setdefault("target_distance", []).append(dist)
+                has = "target_mask" in z.files
+                arrays.setdefault("target_mask", []).append(z["target_mask"] if has else np.zeros((n, 16, 8), np.float32))
+                arrays.setdefault("has_mask", []).append(np.full(n, float(has), np.float32))
                 splits.extend([split_of[d]] * n)
         self.arrays = {k: np.concatenate(v) for k, v in arrays.items()}
         self._split = splits
@@ -100,7 +103,7 @@ class ShardDataset:
             "down": np.stack([decode(self._down[i]) for i in idx]),
             "instruction": [str(s) for s in self.arrays["instruction"][idx]],
         }
-        for key in ("state", "history", "action", "stop", "heatmap", "target_visible"):
+        for key in ("state", "history", "action", "stop", "heatmap", "target_visible", "target_mask", "has_mask"):
             out[key] = self.arrays[key][idx].copy()
         if rng is not None and self.negatives > 0:
             from sim.scenario import absent_target_instruction
@@ -115,6 +118,8 @@ class ShardDataset:
             out["stop"][negative] = 0.0
             out["target_visible"][negative] = 0.0
             out["heatmap"][negative] = 0.0  # no target to point at: heatmap_loss skips these
+            out["target_mask"][negative] = 0.0  # the named object is in no cell: a label, whatever the shard
+            out["has_mask"][negative] = 1.0
             out["negative"] = negative
         return out
 
@@ -148,6 +153,10 @@ class TrainArgs:
     init: Path | None = None  # fine-tune from this checkpoint's weights and config (e.g. after DAgger)
     stop_radius_m: float = 0.0  # widen the stop label (ShardDataset)
     negatives: float = 0.0  # share of absent-target negatives per batch (ShardDataset)
+    film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
+    target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
+    grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
+    new_lr: float | None = None  # lr of the modules --init's checkpoint lacks (zero-initialised ones learn slowly)
 
 
 def _dist():  # type: ignore[no-untyped-def]
@@ -176,21 +185,32 @@ def train(args: TrainArgs) -> Path:
     data = ShardDataset(args.data, args.stop_radius_m, args.negatives)
     out = args.out
     state_path = out / "train_state.json"
+    new_names: set[str] = set()  # parameters --init's checkpoint lacks (they train at --new-lr)
     if args.resume and state_path.exists():
         state = json.loads(state_path.read_text())
         model = load_checkpoint(out, verify_hash=False)
+        new_names = set(state.get("new_params", []))
     else:
         state = {"stage": 1, "step": 0, "history": []}
+        changes: dict[str, Any] = {}
+        if args.film:
+            changes["film"] = True
+        if args.target_mask > 0:
+            changes["target_mask_weight"] = args.target_mask
+        if args.grounded_source:
+            changes["grounded_source"] = args.grounded_source
         if args.init is not None:
-            model = load_checkpoint(args.init)
+            model = load_checkpoint(args.init, config_changes=changes or None)
+            new_names = set(model.state_dict()) - set(load_checkpoint(args.init).state_dict())
         elif args.preset not in PRESETS:
             raise UserError(f"unknown preset {args.preset!r} (choose from {', '.join(PRESETS)})")
         else:
-            model = FreqNavModel(PRESETS[args.preset](routed=args.routed))
+            model = FreqNavModel(PRESETS[args.preset](routed=args.routed, **changes))
         # Stop labels are rare (one per episode, more with --stop-radius): weight them up by the
         # imbalance so the head learns them; predict() subtracts log(weight) again.
         pos = float(data.arrays["stop"].mean())
         model.config = model.config.replace(stop_pos_weight=float(min(50.0, (1 - pos) / max(pos, 1e-3))))
+        state["new_params"] = sorted(new_names)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model.to(device)
     steps_for = {1: args.stage1_steps, 2: args.stage2_steps}
@@ -200,7 +220,10 @@ def train(args: TrainArgs) -> Path:
         stage = state["stage"]
         model.set_stage(stage)
         params = [p for p in model.parameters() if p.requires_grad]
-        opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+        fresh = [p for n, p in model.named_parameters() if p.requires_grad and n in new_names]
+        rest = [p for n, p in model.named_parameters() if p.requires_grad and n not in new_names]
+        groups = [{"params": rest}] + ([{"params": fresh, "lr": args.new_lr or args.lr}] if fresh else [])
+        opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
         if args.resume and state["step"] > 0:
             _load_opt(opt, out / "train_state.safetensors")
         net = model
@@ -306,6 +329,13 @@ def main(argv: list[str]) -> int:
                    help="also label stop within this horizontal distance of the target (m; 0 = expert's)")
     p.add_argument("--negatives", type=float, default=0.0,
                    help="share of each batch turned into absent-target negatives (0..0.9; see ShardDataset)")
+    p.add_argument("--film", action="store_true",
+                   help="FiLM-condition the tiny vision encoder on the instruction (new, or added to --init)")
+    p.add_argument("--target-mask", type=float, default=0.0,
+                   help="add the per-cell target-mask head with this loss weight (needs shards with target_mask)")
+    p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
+                   help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
+    p.add_argument("--new-lr", type=float, help="learning rate of modules --init lacks (default: --lr)")
     p.add_argument("--out", default="runs/freqnav-tiny", help="checkpoint directory")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--unrouted", action="store_true", help="the ablation: all 128 visual tokens")
@@ -328,7 +358,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--negatives must be in [0, 0.9]")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
-                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives)
+                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives, a.film, a.target_mask,
+                     a.grounded_source, a.new_lr)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -343,14 +343,21 @@ class CameraRig:
 
     def target_visible_pixels(self, position_ned: np.ndarray, quaternion: np.ndarray) -> tuple[int, int]:
         """Number of target pixels actually visible (occlusion included) in (front, down)."""
-        if self.target_label == 0:
-            return 0, 0
-        counts = []
+        front, down = self.target_masks(position_ned, quaternion)
+        return int(np.count_nonzero(front)), int(np.count_nonzero(down))
+
+    def target_masks(self, position_ned: np.ndarray, quaternion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(front, down) boolean images, True where the target is visible (occlusion included)."""
+        masks = []
         for which in ("front", "down"):
+            if self.target_label == 0:
+                cam = self.cameras[which]
+                masks.append(np.zeros((cam.height, cam.width), bool))
+                continue
             labels = self.render_view(which, position_ned, quaternion, labels=True)[1]
             assert labels is not None
-            counts.append(int(np.count_nonzero(labels == self.target_label)))
-        return counts[0], counts[1]
+            masks.append(labels == self.target_label)
+        return masks[0], masks[1]
 
     def render_view(
         self, which: str, position_ned: np.ndarray, quaternion: np.ndarray, labels: bool = False

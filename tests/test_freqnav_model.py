@@ -201,3 +201,43 @@ def test_bench_keys() -> None:
     assert t["routed"]["visual_tokens"] == 50 and t["unrouted"]["visual_tokens"] == 128
     assert t["unrouted"]["seq_len"] - t["routed"]["seq_len"] == 78
     assert out["speedup_routed_vs_unrouted"] > 0 and "p95_ms" in t["routed"]["action_head"]
+
+
+def test_film_added_to_a_checkpoint_starts_as_identity_then_trains(trained, tmp_path: Path) -> None:
+    """--film on --init: the new FiLM is zero-initialised (same predictions), its weights are the only
+    ones allowed to be missing, and a few steps make the vision features depend on the instruction."""
+    model, _, _ = trained
+    model.eval()
+    path = save_checkpoint(model, tmp_path / "ck")
+    filmed = load_checkpoint(path, config_changes={"film": True})
+    assert filmed.config.film and filmed.backbone.vision.film is not None
+    batch = make_batch(3, seed=4)
+    a = model.predict(batch, generator=torch.Generator().manual_seed(1))
+    b = filmed.predict(batch, generator=torch.Generator().manual_seed(1))
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+    from safetensors.torch import load_file, save_file
+
+    weights = load_file(str(path / "model.safetensors"))
+    weights.pop("backbone.text_proj.weight")  # not FiLM's: the change must not excuse it
+    save_file(weights, str(path / "model.safetensors"))
+    with pytest.raises(CheckpointError, match="1 missing"):
+        load_checkpoint(path, verify_hash=False, config_changes={"film": True})
+
+    def features(m: FreqNavModel, instruction: str) -> torch.Tensor:
+        with torch.no_grad():
+            stacked = torch.zeros(1, 448, 224, 3, dtype=torch.uint8) + 90
+            return m.backbone.encode_vision(stacked, m.backbone.encode_text([instruction]))[0]
+
+    assert torch.equal(features(filmed, "land on the red truck"), features(filmed, "land on the blue car"))
+    filmed.set_stage(1).train()
+    opt = torch.optim.AdamW([p for p in filmed.parameters() if p.requires_grad], lr=3e-3)
+    for _ in range(5):
+        loss = filmed.forward_train(make_batch(4))["total"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert filmed.backbone.vision.film.out.weight.abs().sum() > 0
+    assert not torch.allclose(features(filmed, "land on the red truck"), features(filmed, "land on the blue car"))
+    with pytest.raises(ValueError, match="needs the instruction"):
+        filmed.backbone.encode_vision(torch.zeros(1, 448, 224, 3, dtype=torch.uint8))

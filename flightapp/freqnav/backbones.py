@@ -37,8 +37,11 @@ class Backbone(Protocol):
     text_dim: int  # width of e_g
     embed_scale: float  # typical token-embedding scale (sets the grounding queries' init)
 
-    def encode_vision(self, stacked: Tensor) -> tuple[Tensor, Tensor]:
-        """(B, 448, 224, 3) uint8, front on top -> front, down grids, each (B, 8, 8, H)."""
+    def encode_vision(self, stacked: Tensor, text: TextFeatures | None = None) -> tuple[Tensor, Tensor]:
+        """(B, 448, 224, 3) uint8, front on top -> front, down grids, each (B, 8, 8, H).
+
+        ``text`` conditions the vision features where the backbone supports it (tiny with ``film``).
+        """
 
     def encode_text(self, instructions: list[str]) -> TextFeatures: ...
 
@@ -90,11 +93,43 @@ def minilm_encode(text: str, max_tokens: int) -> tuple[Tensor, Tensor]:
     return h[:max_tokens].clone(), pooled.clone()
 
 
+class TextFiLM(nn.Module):
+    """Per-channel scale and shift of the vision features from the instruction (FiLM, as in RT-1).
+
+    A learned query attends over the instruction's tokens (so it can pick out the colour and category
+    words, which the mean-pooled sentence embedding drowns in the template's wording), and one linear
+    layer maps that summary to (gamma, beta) for every conditioned stage. It is zero-initialised:
+    a new FiLM is the identity, so it can be added to a trained checkpoint and fine-tuned.
+    """
+
+    def __init__(self, hidden: int, channels: tuple[int, ...], heads: int) -> None:
+        super().__init__()
+        self.channels = channels
+        self.query = nn.Parameter(torch.randn(1, 1, hidden) * 0.02)
+        self.attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.out = nn.Linear(hidden, 2 * sum(channels))
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, text: TextFeatures) -> list[tuple[Tensor, Tensor]]:
+        """-> [(gamma, beta)] per conditioned stage, each (B, C, 1, 1); features become x * (1 + gamma) + beta."""
+        q = self.query.expand(text.tokens.shape[0], -1, -1)
+        summary, _ = self.attn(q, text.tokens, text.tokens, key_padding_mask=~text.mask, need_weights=False)
+        params = self.out(summary[:, 0])
+        out, i = [], 0
+        for c in self.channels:
+            gamma, beta = params[:, i:i + c], params[:, i + c:i + 2 * c]
+            out.append((gamma[:, :, None, None], beta[:, :, None, None]))
+            i += 2 * c
+        return out
+
+
 class TinyVisionEncoder(nn.Module):
     """Small CNN shared by both views: patchify conv, stride-2 stages, residual refine -> (8, 8, H).
 
     The first layer is a ViT-like patch projection (7 px patches on a 224 px view) without a norm:
     on a 2-core CPU a normalised full-resolution stage costs more than the rest of the model.
+    With ``config.film`` every normalised stage is FiLM-conditioned on the instruction (TextFiLM).
     """
 
     def __init__(self, config: FreqNavConfig) -> None:
@@ -111,16 +146,31 @@ class TinyVisionEncoder(nn.Module):
         self.stem = nn.Sequential(*layers)
         self.refine = nn.Sequential(nn.Conv2d(config.hidden, config.hidden, 3, padding=1),
                                     nn.GroupNorm(8, config.hidden), nn.GELU())
+        self.film = TextFiLM(config.hidden, (*chans[1:], config.hidden), config.seq_heads) if config.film else None
 
-    def forward(self, stacked: Tensor) -> tuple[Tensor, Tensor]:
+    def _run(self, layers: nn.Sequential, x: Tensor, film: list[tuple[Tensor, Tensor]]) -> Tensor:
+        """The layers in order, FiLM right after each GroupNorm (before its activation)."""
+        for layer in layers:
+            x = layer(x)
+            if film and isinstance(layer, nn.GroupNorm):
+                gamma, beta = film.pop(0)
+                x = x * (1 + gamma) + beta
+        return x
+
+    def forward(self, stacked: Tensor, text: TextFeatures | None = None) -> tuple[Tensor, Tensor]:
         b = stacked.shape[0]
         x = _normalise(stacked, IMAGENET_MEAN, IMAGENET_STD, self.stem[0].weight.dtype)
         h = x.shape[2] // 2
         views = torch.cat([x[:, :, :h], x[:, :, h:]], dim=0)  # (2B, 3, 224, 224): front then down
         if views.shape[-1] != self.px:
             views = F.interpolate(views, size=(self.px, self.px), mode="area")
-        f = self.stem(views)
-        f = (f + self.refine(f)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
+        film: list[tuple[Tensor, Tensor]] = []
+        if self.film is not None:
+            if text is None:
+                raise ValueError("this backbone is FiLM-conditioned: encode_vision needs the instruction's TextFeatures")
+            film = [(torch.cat([g, g]), torch.cat([bt, bt])) for g, bt in self.film(text)]  # both views
+        f = self._run(self.stem, views, film)
+        f = (f + self._run(self.refine, f, film)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
         return f[:b], f[b:]
 
 
@@ -144,8 +194,8 @@ class TinyBackbone(nn.Module):
         self.encoder = nn.TransformerEncoder(layer, config.seq_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(h)
 
-    def encode_vision(self, stacked: Tensor) -> tuple[Tensor, Tensor]:
-        return self.vision(stacked)
+    def encode_vision(self, stacked: Tensor, text: TextFeatures | None = None) -> tuple[Tensor, Tensor]:
+        return self.vision(stacked, text)
 
     def encode_text(self, instructions: list[str]) -> TextFeatures:
         dev = self.text_proj.weight.device
@@ -272,7 +322,8 @@ class QwenVLBackbone(nn.Module):
         thw = torch.tensor([[1, gh, gw]] * b, device=stacked.device)
         return x.to(dtype), thw
 
-    def encode_vision(self, stacked: Tensor) -> tuple[Tensor, Tensor]:
+    def encode_vision(self, stacked: Tensor, text: TextFeatures | None = None) -> tuple[Tensor, Tensor]:
+        # text is unused: the pretrained LM binds the instruction to the image tokens itself
         pixels, thw = self.pixel_patches(stacked)
         with torch.no_grad():  # frozen vision tower (preprint): no activations kept for backward
             merged = self._visual(pixels, grid_thw=thw).pooler_output  # (B*gh/m*gw/m, H), raster per image

@@ -63,10 +63,10 @@ def _timer(model: FreqNavModel) -> Callable[[], tuple[tuple[float, ...], int, in
     def step() -> tuple[tuple[float, ...], int, int]:
         sync()
         t0 = time.perf_counter()
-        front, down = model.backbone.encode_vision(stack_views(b["front"], b["down"]))
+        text = model.backbone.encode_text(b["instruction"])
+        front, down = model.backbone.encode_vision(stack_views(b["front"], b["down"]), text)
         sync()
         t1 = time.perf_counter()
-        text = model.backbone.encode_text(b["instruction"])
         routed = model.router(front, down, text.pooled, stochastic=False)
         q = model.backbone.forward_sequence(routed.tokens, text, model.grounding.embeddings(1)).float()
         model.grounding.heatmap_logits(q), model.grounding.grounded_logit(q)

@@ -62,8 +62,13 @@ def read_meta(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"checkpoint {path}: {META} is not valid JSON ({e})") from None
 
 
-def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", verify_hash: bool = True) -> FreqNavModel:
-    """Rebuild the model from ``path``; raises CheckpointError (one line) on any problem. Returns eval mode."""
+def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", verify_hash: bool = True,
+                    config_changes: dict[str, Any] | None = None) -> FreqNavModel:
+    """Rebuild the model from ``path``; raises CheckpointError (one line) on any problem. Returns eval mode.
+
+    ``config_changes`` (for fine-tuning) rebuilds with an amended config; weights of modules that
+    the change adds (e.g. ``film``) may be missing and keep their fresh initialisation.
+    """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -85,11 +90,17 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", verify
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"checkpoint {root}: corrupt {WEIGHTS} ({str(e).splitlines()[0]})") from None
     try:
+        added: set[str] = set()
+        if config_changes:
+            changed = config.replace(**config_changes)
+            with torch.device("meta"):  # only the key names are needed
+                added = set(FreqNavModel(changed).state_dict()) - set(FreqNavModel(config).state_dict())
+            config = changed
         model = FreqNavModel(config)
     except Exception as e:  # e.g. qwen_path missing on this machine
         raise CheckpointError(f"checkpoint {root}: cannot build the model: {str(e).splitlines()[0]}") from None
     expected = set(model.state_dict()) - model.extra_weight_exclusions()
-    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
+    missing, unexpected = sorted(expected - set(state) - added), sorted(set(state) - expected)
     if missing or unexpected:
         raise CheckpointError(f"checkpoint {root}: weights do not match {CONFIG} "
                               f"({len(missing)} missing e.g. {missing[:2]}, {len(unexpected)} unexpected e.g. {unexpected[:2]})")

@@ -44,6 +44,10 @@ class FreqNavConfig:
     seq_ff: int = 256
     text_max_tokens: int = 16  # instruction tokens kept (targets are short descriptions)
     text_dim: int = 384  # all-MiniLM-L6-v2 width
+    # FiLM the vision stages on the instruction (backbones.TextFiLM). Without it the small from-scratch
+    # model grounds the category but not the colour: `flightapp probe` scores the named object and a
+    # same-category object of another colour alike.
+    film: bool = False
 
     # Qwen2.5-VL backbone
     qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
@@ -65,8 +69,9 @@ class FreqNavConfig:
     query_cols: int = 8
     grounding_horizon: int = 3  # h_g: the heatmap target is the expert waypoint this many steps ahead
     heatmap_sigma_px: float = 28.0  # Gaussian target width, one grid cell of a 224 px view
-    grounded_source: Literal["head", "heatmap"] = "head"
-    grounded_threshold: float = 0.5  # on the grounded head's probability, or on the heatmap peak
+    # "mask": the highest per-cell probability of the target-mask head (needs target_mask_weight > 0)
+    grounded_source: Literal["head", "heatmap", "mask"] = "head"
+    grounded_threshold: float = 0.5  # on the grounded head's probability, the heatmap peak or the mask peak
 
     # DiT action head
     dit_hidden: int = 128
@@ -91,6 +96,7 @@ class FreqNavConfig:
     stop_pos_weight: float = 1.0  # raise when stop labels are rare (one or a few per episode)
     heatmap_weight: float = 0.5
     grounded_weight: float = 0.5
+    target_mask_weight: float = 0.0  # > 0 adds the per-cell target-mask head and loss (grounding.py)
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -107,6 +113,8 @@ class FreqNavConfig:
             if core <= 0 or core % 2:
                 raise ValueError(f"n_visual_tokens - n_bank_tokens = {core} must be positive and even (two views)")
             _core_crop(core // 2)
+        if self.grounded_source == "mask" and self.target_mask_weight <= 0:
+            raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
             if not 0 < self.n_bank_tokens <= GRID * GRID:
                 raise ValueError(f"n_bank_tokens {self.n_bank_tokens} must be in 1..64")
 

@@ -57,6 +57,27 @@ def heatmap_target(uv_front: tuple[float, float] | None, uv_down: tuple[float, f
     return (out / total).astype(np.float32) if total > 0 else out.astype(np.float32)
 
 
+def target_mask_grid(front: np.ndarray, down: np.ndarray, cols: int = GRID) -> np.ndarray:
+    """(16, 8) float32: 1 where a cell of the stacked views holds any visible target pixel, front on
+    top; the grid of the grounding queries, so each query can be told whether the named object is
+    in its cell."""
+    out = []
+    for m in (front, down):
+        h, w = m.shape
+        out.append(m.reshape(cols, h // cols, cols, w // cols).any(axis=(1, 3)))
+    return np.concatenate(out).astype(np.float32)
+
+
+def target_mask_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """Per-cell BCE over the samples with a mask label; the few target cells weigh as much as the rest."""
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    x, t = logits[valid].flatten(1), target[valid].flatten(1).float()
+    pos = t.sum().clamp_min(1.0)
+    weight = torch.where(t > 0, (t.numel() - pos) / pos, torch.ones_like(t)).clamp(max=50.0)
+    return F.binary_cross_entropy_with_logits(x, t, weight=weight)
+
+
 class GroundingQueries(nn.Module):
     """The 128 learnable queries (+ 2-D PE), the heatmap head and the grounded head on Q_t."""
 
@@ -72,6 +93,11 @@ class GroundingQueries(nn.Module):
                                           nn.Linear(hidden // 2, 1))
         self.grounded_head = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden // 2), nn.GELU(),
                                            nn.Linear(hidden // 2, 1))
+        # Not in the preprint: with target_mask_weight > 0 each query also says whether the named
+        # object is in its cell, a dense grounding signal that a from-scratch backbone needs to tell
+        # the red truck from the blue one (the waypoint heatmap alone does not make it look at colour).
+        self.mask_head = (nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, 1))
+                          if config.target_mask_weight > 0 else None)
 
     def embeddings(self, batch: int) -> Tensor:
         """(B, n_queries, H) query inputs for the backbone sequence."""
@@ -81,6 +107,12 @@ class GroundingQueries(nn.Module):
     def heatmap_logits(self, q_states: Tensor) -> Tensor:
         """(B, 16, 8) logits; softmax over all 128 cells gives the heatmap."""
         return self.heatmap_head(q_states).squeeze(-1).float().view(-1, self.rows, self.cols)
+
+    def mask_logits(self, q_states: Tensor) -> Tensor | None:
+        """(B, 16, 8) per-cell logits that the named object is there (None without the mask head)."""
+        if self.mask_head is None:
+            return None
+        return self.mask_head(q_states).squeeze(-1).float().view(-1, self.rows, self.cols)
 
     def grounded_logit(self, q_states: Tensor) -> Tensor:
         """(B,) logit that the target is visible in either view (mean-pooled query states)."""

@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from flightapp.freqnav.backbones import make_backbone
 from flightapp.freqnav.config import FreqNavConfig
 from flightapp.freqnav.dit import ActionHead
-from flightapp.freqnav.grounding import GroundingQueries, heatmap_loss, heatmap_probs
+from flightapp.freqnav.grounding import GroundingQueries, heatmap_loss, heatmap_probs, target_mask_loss
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
 from flightapp.freqnav.router import FrequencyTokenRouter
 
@@ -42,6 +42,13 @@ class Perception:
     route_probs: Tensor | None
     heatmap_logits: Tensor  # (B, 16, 8)
     grounded_logit: Tensor  # (B,)
+    mask_logits: Tensor | None  # (B, 16, 8) with the target-mask head
+
+    def grounded_prob(self, source: str) -> Tensor:
+        """(B,) the SEARCH->REACH signal: the grounded head's, or the mask head's peak, probability."""
+        if source == "mask" and self.mask_logits is not None:
+            return torch.sigmoid(self.mask_logits.flatten(1).max(-1).values)
+        return torch.sigmoid(self.grounded_logit)
 
 
 @dataclass
@@ -100,13 +107,13 @@ class FreqNavModel(nn.Module):
     def perceive(self, batch: Mapping[str, Any], stochastic: bool | None = None) -> Perception:
         """Vision -> router -> sequence -> query states and the grounding heads."""
         stacked = stack_views(batch["front"], batch["down"])
-        front, down = self.backbone.encode_vision(stacked)
         text = self.backbone.encode_text(batch["instruction"])
+        front, down = self.backbone.encode_vision(stacked, text)
         routed = self.router(front, down, text.pooled, stochastic=stochastic)
         queries = self.grounding.embeddings(stacked.shape[0])
         q = self.backbone.forward_sequence(routed.tokens, text, queries).float()
         return Perception(q, routed.bank, routed.probs, self.grounding.heatmap_logits(q),
-                          self.grounding.grounded_logit(q))
+                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q))
 
     def _actions_normalised(self, batch: Mapping[str, Any]) -> Tensor:
         a = batch["action"]
@@ -131,6 +138,9 @@ class FreqNavModel(nn.Module):
                 gr = F.binary_cross_entropy_with_logits(per.grounded_logit, batch["target_visible"].float())
             else:
                 gr = zero
+            mk = zero
+            if per.mask_logits is not None and "target_mask" in batch:
+                mk = target_mask_loss(per.mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
         with torch.no_grad() if self.stage == 1 else contextlib.nullcontext():
             # the context projection belongs to the action head, so it trains in stages 0 and 2
             ctx = self.action_head.context(per.q_states, batch["state"], batch["history"])
@@ -140,10 +150,12 @@ class FreqNavModel(nn.Module):
             pos_w = torch.tensor(cfg.stop_pos_weight, device=ctx.device)
             stop = F.binary_cross_entropy_with_logits(self.action_head.stop_logit(ctx), batch["stop"].float(),
                                                       pos_weight=pos_w)
-        perception = cfg.heatmap_weight * hm + cfg.grounded_weight * gr
+        perception = cfg.heatmap_weight * hm + cfg.grounded_weight * gr + cfg.target_mask_weight * mk
         control = cfg.flow_weight * flow + cfg.stop_weight * stop
         total = {0: perception + control, 1: perception, 2: control}[self.stage]
         out = {"flow": flow, "stop": stop, "heatmap": hm, "grounded": gr, "total": total}
+        if per.mask_logits is not None:
+            out["target_mask"] = mk
         if per.route_probs is not None:
             out["bank_entropy"] = -(per.route_probs * per.route_probs.clamp_min(1e-9).log()).sum(-1).mean().detach()
         return out
@@ -160,7 +172,7 @@ class FreqNavModel(nn.Module):
         # odds by w; shifting the logit by log w gives back a calibrated probability for the 0.5 threshold.
         stop_logit = self.action_head.stop_logit(ctx) - math.log(max(self.config.stop_pos_weight, 1.0))
         return Prediction(self.normalizer.denormalize(a.float()), torch.sigmoid(stop_logit),
-                          per.bank, heatmap_probs(per.heatmap_logits), torch.sigmoid(per.grounded_logit))
+                          per.bank, heatmap_probs(per.heatmap_logits), per.grounded_prob(self.config.grounded_source))
 
     def extra_weight_exclusions(self) -> set[str]:
         """State-dict keys a checkpoint leaves out: a pretrained Qwen's base weights (they load from qwen_path)."""

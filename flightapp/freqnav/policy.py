@@ -121,7 +121,7 @@ class FreqNavPolicy:
             peak = float(heat.max())
             row, col = np.unravel_index(int(heat.argmax()), heat.shape)
             g_prob = float(pred.grounded_prob[i])
-            score = g_prob if cfg.grounded_source == "head" else peak
+            score = peak if cfg.grounded_source == "heatmap" else g_prob
             bank = int(pred.bank[i])
             info = {"bank_name": BANK_NAMES[bank] if bank >= 0 else "unrouted", "grounded_prob": g_prob,
                     "heatmap_peak": peak, "heatmap_peak_cell": (int(row), int(col)),
