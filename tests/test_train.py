@@ -36,6 +36,19 @@ def test_collected_samples_are_labelled_consistently(dataset: Path) -> None:
     assert np.all(data.arrays["action"][:, 0] <= 6.0 + 1e-6)
 
 
+def test_target_mask_marks_the_cells_where_the_target_is_seen(dataset: Path) -> None:
+    from flightapp.freqnav.grounding import target_mask_grid
+
+    data = ShardDataset(dataset)
+    mask, visible = data.arrays["target_mask"], data.arrays["target_visible"]
+    assert mask.shape == (len(data), 16, 8) and data.arrays["has_mask"].all()
+    assert np.array_equal(mask.reshape(len(data), -1).any(1), visible > 0)  # a target cell iff the target is seen
+    front, down = np.zeros((224, 224), bool), np.zeros((224, 224), bool)
+    front[30, 200], down[223, 0] = True, True  # cell (1, 7) of the front view, (7, 0) of the down view
+    grid = target_mask_grid(front, down)
+    assert grid.sum() == 2 and grid[1, 7] == 1 and grid[8 + 7, 0] == 1
+
+
 def test_stop_radius_widens_the_stop_label_to_the_samples_near_the_target(dataset: Path) -> None:
     plain, wide = ShardDataset(dataset), ShardDataset([dataset], stop_radius_m=15.0)
     dist = plain.arrays["target_distance"]
@@ -62,8 +75,9 @@ def test_absent_target_negatives_name_nothing_in_the_world_and_carry_no_target(d
         assert (c1, k1) not in {(o.colour, o.category) for o in world.objects}
         assert (c1 == c0) != (k1 == k0)  # one attribute swapped: the hard negatives
     assert not b["stop"][neg].any() and not b["target_visible"][neg].any() and not b["heatmap"][neg].any()
+    assert not b["target_mask"][neg].any() and b["has_mask"][neg].all()  # a labelled "nowhere"
     keep = ~neg
-    for key in ("stop", "target_visible", "heatmap", "action"):
+    for key in ("stop", "target_visible", "heatmap", "action", "target_mask"):
         assert np.array_equal(b[key][keep], plain[key][keep])
     assert [b["instruction"][j] for j in np.nonzero(keep)[0]] == [plain["instruction"][j] for j in np.nonzero(keep)[0]]
 
@@ -123,6 +137,26 @@ def test_fine_tuning_starts_from_the_init_checkpoint(dataset: Path, tmp_path: Pa
     # stage 2 trains only the action head: perception weights are the init's, the head moved
     assert np.array_equal(before["backbone.encoder.layers.0.linear1.weight"], after["backbone.encoder.layers.0.linear1.weight"])
     assert any(not np.array_equal(before[k], after[k]) for k in before if k.startswith("action_head."))
+
+
+def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(dataset: Path, tmp_path: Path) -> None:
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    tuned = tmp_path / "tuned"
+    train(TrainArgs(dataset, tuned, stage1_steps=3, stage2_steps=0, batch_size=4, threads=1, init=base, film=True,
+                    target_mask=1.0, grounded_source="mask", new_lr=1e-2))
+    before, after = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
+    cfg = load_checkpoint(tuned).config
+    assert cfg.film and cfg.target_mask_weight == 1.0 and cfg.grounded_source == "mask"
+    added = sorted(set(after) - set(before))
+    assert added and all(k.startswith(("backbone.vision.film.", "grounding.mask_head.")) for k in added)
+    film_out = after["backbone.vision.film.out.weight"]
+    assert np.abs(film_out).max() > 1e-3  # moved off its zero init (at 1e-2 it moves ~1e-2 a step)
+    old = before["backbone.encoder.layers.0.linear1.weight"]
+    assert np.abs(after["backbone.encoder.layers.0.linear1.weight"] - old).max() < 1e-3  # --lr 1e-4: ~3e-4
+    import json
+    history = json.loads((tuned / "train_state.json").read_text())["history"]
+    assert history and "target_mask" in history[-1]
 
 
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
