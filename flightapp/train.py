@@ -157,6 +157,7 @@ class TrainArgs:
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
     new_lr: float | None = None  # lr of the modules --init's checkpoint lacks (zero-initialised ones learn slowly)
+    joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
 
 
 def _dist():  # type: ignore[no-untyped-def]
@@ -218,7 +219,7 @@ def train(args: TrainArgs) -> Path:
     done_here = 0
     while state["stage"] <= 2:
         stage = state["stage"]
-        model.set_stage(stage)
+        model.set_stage(0 if args.joint and stage == 1 else stage)
         params = [p for p in model.parameters() if p.requires_grad]
         fresh = [p for n, p in model.named_parameters() if p.requires_grad and n in new_names]
         rest = [p for n, p in model.named_parameters() if p.requires_grad and n not in new_names]
@@ -286,6 +287,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "data": ",".join(map(str, args.data)) if isinstance(args.data, list) else str(args.data),
             "init": str(args.init) if args.init else None, "stop_radius_m": args.stop_radius_m, "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
+            "new_lr": args.new_lr, "negatives": args.negatives, "joint": args.joint,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -336,6 +338,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--new-lr", type=float, help="learning rate of modules --init lacks (default: --lr)")
+    p.add_argument("--joint", action="store_true",
+                   help="stage 1 trains the whole model on all losses (not the preprint's split; stage 2 follows)")
     p.add_argument("--out", default="runs/freqnav-tiny", help="checkpoint directory")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--unrouted", action="store_true", help="the ablation: all 128 visual tokens")
@@ -359,7 +363,7 @@ def main(argv: list[str]) -> int:
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives, a.film, a.target_mask,
-                     a.grounded_source, a.new_lr)
+                     a.grounded_source, a.new_lr, a.joint)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

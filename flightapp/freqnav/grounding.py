@@ -10,6 +10,8 @@ A grounded head (target visible in either view) gives the state machine its SEAR
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -68,14 +70,23 @@ def target_mask_grid(front: np.ndarray, down: np.ndarray, cols: int = GRID) -> n
     return np.concatenate(out).astype(np.float32)
 
 
+# Target cells are ~2 % of the 128; weighting them x10 makes the head find them without drowning the
+# absent-target negatives (all-zero masks). mask_probs() takes the weight's log off again.
+MASK_POS_WEIGHT = 10.0
+
+
 def target_mask_loss(logits: Tensor, target: Tensor, valid: Tensor) -> Tensor:
-    """Per-cell BCE over the samples with a mask label; the few target cells weigh as much as the rest."""
+    """Per-cell BCE (target cells weighted MASK_POS_WEIGHT) over the samples with a mask label."""
     if not bool(valid.any()):
         return logits.sum() * 0.0
-    x, t = logits[valid].flatten(1), target[valid].flatten(1).float()
-    pos = t.sum().clamp_min(1.0)
-    weight = torch.where(t > 0, (t.numel() - pos) / pos, torch.ones_like(t)).clamp(max=50.0)
-    return F.binary_cross_entropy_with_logits(x, t, weight=weight)
+    pos_weight = torch.tensor(MASK_POS_WEIGHT, device=logits.device)
+    return F.binary_cross_entropy_with_logits(logits[valid].flatten(1), target[valid].flatten(1).float(),
+                                              pos_weight=pos_weight)
+
+
+def mask_probs(logits: Tensor) -> Tensor:
+    """Calibrated per-cell probabilities from the mask head's logits (pos-weight shift removed)."""
+    return torch.sigmoid(logits - math.log(MASK_POS_WEIGHT))
 
 
 class GroundingQueries(nn.Module):

@@ -30,7 +30,7 @@ from torch import Tensor, nn
 from flightapp.freqnav.backbones import make_backbone
 from flightapp.freqnav.config import FreqNavConfig
 from flightapp.freqnav.dit import ActionHead
-from flightapp.freqnav.grounding import GroundingQueries, heatmap_loss, heatmap_probs, target_mask_loss
+from flightapp.freqnav.grounding import GroundingQueries, heatmap_loss, heatmap_probs, mask_probs, target_mask_loss
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
 from flightapp.freqnav.router import FrequencyTokenRouter
 
@@ -47,7 +47,7 @@ class Perception:
     def grounded_prob(self, source: str) -> Tensor:
         """(B,) the SEARCH->REACH signal: the grounded head's, or the mask head's peak, probability."""
         if source == "mask" and self.mask_logits is not None:
-            return torch.sigmoid(self.mask_logits.flatten(1).max(-1).values)
+            return mask_probs(self.mask_logits).flatten(1).max(-1).values
         return torch.sigmoid(self.grounded_logit)
 
 

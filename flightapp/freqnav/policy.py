@@ -5,7 +5,8 @@ from REACH) comes from the grounded head by default: a target-visible classifier
 states, trained from the collector's ``target_visible`` label. The heatmap cannot serve by itself in
 general, because it always localises the next waypoint (h_g steps ahead), visible target or not; with
 ``config.grounded_source == "heatmap"`` the heatmap peak probability (1/128 = uniform) is thresholded
-instead, for checkpoints trained without ``target_visible``.
+instead, for checkpoints trained without ``target_visible``; with ``"mask"`` the target-mask head's
+highest cell probability (checkpoints trained with ``--target-mask``).
 """
 
 from __future__ import annotations
