@@ -159,6 +159,19 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
     assert history and "target_mask" in history[-1]
 
 
+def test_joint_stage_one_trains_the_action_head_with_perception(dataset: Path, tmp_path: Path) -> None:
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    before = load_file(str(base / "model.safetensors"))
+    for joint in (False, True):
+        out = tmp_path / f"joint-{joint}"
+        train(TrainArgs(dataset, out, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1, init=base, joint=joint))
+        after = load_file(str(out / "model.safetensors"))
+        head_moved = any(not np.array_equal(before[k], after[k]) for k in before if k.startswith("action_head."))
+        assert head_moved == joint  # the preprint's stage 1 leaves the DiT alone; --joint trains it
+        assert not np.array_equal(before["backbone.text_proj.weight"], after["backbone.text_proj.weight"])
+
+
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
                     resume=resume, threads=1, stop_after=stop_after))
