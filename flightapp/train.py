@@ -157,6 +157,7 @@ class TrainArgs:
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
     new_lr: float | None = None  # lr of the modules --init's checkpoint lacks (zero-initialised ones learn slowly)
+    grid_mask: float = 0.0  # > 0: add the grid target-mask head with this loss weight (model.py)
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
 
 
@@ -198,6 +199,8 @@ def train(args: TrainArgs) -> Path:
             changes["film"] = True
         if args.target_mask > 0:
             changes["target_mask_weight"] = args.target_mask
+        if args.grid_mask > 0:
+            changes["grid_mask_weight"] = args.grid_mask
         if args.grounded_source:
             changes["grounded_source"] = args.grounded_source
         if args.init is not None:
@@ -335,6 +338,8 @@ def main(argv: list[str]) -> int:
                    help="FiLM-condition the tiny vision encoder on the instruction (new, or added to --init)")
     p.add_argument("--target-mask", type=float, default=0.0,
                    help="add the per-cell target-mask head with this loss weight (needs shards with target_mask)")
+    p.add_argument("--grid-mask", type=float, default=0.0,
+                   help="add the target-mask head on the view grids (before the router) with this loss weight")
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--new-lr", type=float, help="learning rate of modules --init lacks (default: --lr)")
@@ -363,7 +368,7 @@ def main(argv: list[str]) -> int:
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives, a.film, a.target_mask,
-                     a.grounded_source, a.new_lr, a.joint)
+                     a.grounded_source, a.new_lr, a.grid_mask, a.joint)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

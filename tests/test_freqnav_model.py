@@ -241,3 +241,24 @@ def test_film_added_to_a_checkpoint_starts_as_identity_then_trains(trained, tmp_
     assert not torch.allclose(features(filmed, "land on the red truck"), features(filmed, "land on the blue car"))
     with pytest.raises(ValueError, match="needs the instruction"):
         filmed.backbone.encode_vision(torch.zeros(1, 448, 224, 3, dtype=torch.uint8))
+
+
+def test_mask_heads_train_on_target_cells_and_reach_the_film() -> None:
+    """The query and grid target-mask losses are computed where labels exist, and the grid head's
+    gradient flows straight into the FiLM-conditioned vision encoder."""
+    torch.manual_seed(0)
+    model = FreqNavModel(small(film=True, target_mask_weight=1.0, grid_mask_weight=1.0)).set_stage(1)
+    batch = make_batch(4)
+    mask = np.zeros((4, 16, 8), np.float32)
+    mask[:, 3, 4] = 1.0
+    batch.update(target_mask=mask, has_mask=np.array([1, 1, 0, 1], np.float32))
+    out = model.forward_train(batch)
+    assert out["target_mask"] > 0 and out["grid_mask"] > 0
+    out["grid_mask"].backward()
+    assert model.grid_mask_head.weight.grad.abs().sum() > 0
+    assert model.backbone.vision.refine[0].weight.grad.abs().sum() > 0
+    assert model.grounding.mask_head[1].weight.grad is None  # the grid loss does not touch the query head
+    batch["has_mask"][:] = 0  # no labels: no loss
+    assert float(model.forward_train(batch)["grid_mask"].detach()) == 0.0
+    with pytest.raises(ValueError, match="target_mask_weight"):
+        small(grounded_source="mask")

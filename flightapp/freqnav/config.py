@@ -97,6 +97,9 @@ class FreqNavConfig:
     heatmap_weight: float = 0.5
     grounded_weight: float = 0.5
     target_mask_weight: float = 0.0  # > 0 adds the per-cell target-mask head and loss (grounding.py)
+    # > 0 adds a training-only target-mask head straight on the two 8x8 view grids (before the router):
+    # the shortest gradient path from "which cell holds the named object" into the (FiLM) vision encoder
+    grid_mask_weight: float = 0.0
     dropout: float = 0.0
 
     def __post_init__(self) -> None:

@@ -43,6 +43,7 @@ class Perception:
     heatmap_logits: Tensor  # (B, 16, 8)
     grounded_logit: Tensor  # (B,)
     mask_logits: Tensor | None  # (B, 16, 8) with the target-mask head
+    grid_mask_logits: Tensor | None = None  # (B, 16, 8) with the grid target-mask head (training only)
 
     def grounded_prob(self, source: str) -> Tensor:
         """(B,) the SEARCH->REACH signal: the grounded head's, or the mask head's peak, probability."""
@@ -72,6 +73,7 @@ class FreqNavModel(nn.Module):
         self.router = FrequencyTokenRouter(config, self.backbone.text_dim)
         self.grounding = GroundingQueries(config, h, self.backbone.embed_scale)
         self.action_head = ActionHead(config, h)
+        self.grid_mask_head = nn.Linear(h, 1) if config.grid_mask_weight > 0 else None
         self.normalizer = ActionNormalizer(config)
         self.stage = 0
         self.set_stage(0)
@@ -86,7 +88,9 @@ class FreqNavModel(nn.Module):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
     def perception_parameters(self) -> list[nn.Parameter]:
-        return [*self.backbone.perception_parameters(), *self.router.parameters(), *self.grounding.parameters()]
+        extra = list(self.grid_mask_head.parameters()) if self.grid_mask_head is not None else []
+        return [*self.backbone.perception_parameters(), *self.router.parameters(), *self.grounding.parameters(),
+                *extra]
 
     def set_stage(self, stage: int) -> FreqNavModel:
         """0 = joint, 1 = perception (backbone/LoRA + router + grounding), 2 = DiT + stop head."""
@@ -112,8 +116,11 @@ class FreqNavModel(nn.Module):
         routed = self.router(front, down, text.pooled, stochastic=stochastic)
         queries = self.grounding.embeddings(stacked.shape[0])
         q = self.backbone.forward_sequence(routed.tokens, text, queries).float()
+        grid_mask = None
+        if self.grid_mask_head is not None:
+            grid_mask = self.grid_mask_head(torch.cat([front, down], dim=1)).squeeze(-1).float()  # front rows on top
         return Perception(q, routed.bank, routed.probs, self.grounding.heatmap_logits(q),
-                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q))
+                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q), grid_mask)
 
     def _actions_normalised(self, batch: Mapping[str, Any]) -> Tensor:
         a = batch["action"]
@@ -138,9 +145,11 @@ class FreqNavModel(nn.Module):
                 gr = F.binary_cross_entropy_with_logits(per.grounded_logit, batch["target_visible"].float())
             else:
                 gr = zero
-            mk = zero
+            mk = gm = zero
             if per.mask_logits is not None and "target_mask" in batch:
                 mk = target_mask_loss(per.mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
+            if per.grid_mask_logits is not None and "target_mask" in batch:
+                gm = target_mask_loss(per.grid_mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
         with torch.no_grad() if self.stage == 1 else contextlib.nullcontext():
             # the context projection belongs to the action head, so it trains in stages 0 and 2
             ctx = self.action_head.context(per.q_states, batch["state"], batch["history"])
@@ -150,12 +159,15 @@ class FreqNavModel(nn.Module):
             pos_w = torch.tensor(cfg.stop_pos_weight, device=ctx.device)
             stop = F.binary_cross_entropy_with_logits(self.action_head.stop_logit(ctx), batch["stop"].float(),
                                                       pos_weight=pos_w)
-        perception = cfg.heatmap_weight * hm + cfg.grounded_weight * gr + cfg.target_mask_weight * mk
+        perception = (cfg.heatmap_weight * hm + cfg.grounded_weight * gr + cfg.target_mask_weight * mk
+                      + cfg.grid_mask_weight * gm)
         control = cfg.flow_weight * flow + cfg.stop_weight * stop
         total = {0: perception + control, 1: perception, 2: control}[self.stage]
         out = {"flow": flow, "stop": stop, "heatmap": hm, "grounded": gr, "total": total}
         if per.mask_logits is not None:
             out["target_mask"] = mk
+        if per.grid_mask_logits is not None:
+            out["grid_mask"] = gm
         if per.route_probs is not None:
             out["bank_entropy"] = -(per.route_probs * per.route_probs.clamp_min(1e-9).log()).sum(-1).mean().detach()
         return out
