@@ -25,23 +25,25 @@ class HeadRates:
     grounded_above: float
     grounded_mean: float
     stop_above: float
+    mask_peak_mean: float  # the target-mask head's highest cell probability (nan without the head)
 
 
 def _rates(model, batch: dict) -> HeadRates:  # type: ignore[no-untyped-def]
     pred = model.predict(batch)
     g, s = pred.grounded_prob.float().cpu().numpy(), pred.stop_prob.float().cpu().numpy()
-    return HeadRates(float((g > 0.5).mean()), float(g.mean()), float((s > 0.5).mean()))
+    peak = float("nan") if pred.target_mask is None else float(pred.target_mask.flatten(1).max(-1).values.mean())
+    return HeadRates(float((g > 0.5).mean()), float(g.mean()), float((s > 0.5).mean()), peak)
 
 
 def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
-          batch_size: int = 32) -> tuple[HeadRates, HeadRates, int]:
+          batch_size: int = 32, max_distance_m: float = float("inf")) -> tuple[HeadRates, HeadRates, int]:
     """(rates with the true instruction, rates with the absent-target one, samples used)."""
     from flightapp.freqnav.checkpoint import load_checkpoint
     from flightapp.train import ShardDataset
 
     ds = ShardDataset(data, negatives=1.0)
     model = load_checkpoint(checkpoint)
-    visible = np.nonzero(ds.arrays["target_visible"] > 0.5)[0]
+    visible = np.nonzero((ds.arrays["target_visible"] > 0.5) & (ds.arrays["target_distance"] <= max_distance_m))[0]
     rng = np.random.default_rng(seed)
     idx = rng.choice(visible, min(samples, len(visible)), replace=False)
     true_parts, swapped_parts = [], []
@@ -64,7 +66,7 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
 
 def _mean(parts: list[tuple[int, HeadRates]], n: int) -> HeadRates:
     return HeadRates(*(sum(k * getattr(r, f) for k, r in parts) / n
-                       for f in ("grounded_above", "grounded_mean", "stop_above")))
+                       for f in ("grounded_above", "grounded_mean", "stop_above", "mask_peak_mean")))
 
 
 def main(argv: list[str]) -> int:
@@ -77,12 +79,16 @@ def main(argv: list[str]) -> int:
     p.add_argument("--data", nargs="+", required=True, help="dataset directories from flightapp collect")
     p.add_argument("--samples", type=int, default=96, help="visible-target samples to probe")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--max-distance", type=float, default=float("inf"),
+                   help="only samples within this horizontal distance of the target, m (where landing is decided)")
     a = p.parse_args(argv)
     if a.samples < 1:
         raise UserError("--samples must be at least 1")
-    true, swapped, n = probe(Path(a.checkpoint), [Path(d) for d in a.data], a.samples, a.seed)
+    true, swapped, n = probe(Path(a.checkpoint), [Path(d) for d in a.data], a.samples, a.seed,
+                             max_distance_m=a.max_distance)
     print(f"{n} visible-target samples, {a.checkpoint}")
-    print("instruction        grounded>0.5  grounded mean  stop>0.5")
+    print("instruction        grounded>0.5  grounded mean  stop>0.5  mask peak")
     for name, r in (("true", true), ("absent target", swapped)):
-        print(f"{name:<18} {100 * r.grounded_above:>11.1f}%  {r.grounded_mean:>13.2f}  {100 * r.stop_above:>7.1f}%")
+        peak = "        -" if r.mask_peak_mean != r.mask_peak_mean else f"{r.mask_peak_mean:>9.2f}"
+        print(f"{name:<18} {100 * r.grounded_above:>11.1f}%  {r.grounded_mean:>13.2f}  {100 * r.stop_above:>7.1f}%  {peak}")
     return 0

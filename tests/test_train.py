@@ -118,6 +118,13 @@ def test_probe_shows_both_passes_on_the_same_samples_and_the_cli_prints_them(dat
     # the two passes differ only in the instruction, so a text-blind model would score them equally;
     # the shipped model is not entirely text-blind: its mean grounded probability moves
     assert true.grounded_mean != swapped.grounded_mean
+    assert true.mask_peak_mean != true.mask_peak_mean  # nan: the shipped checkpoint has no mask head
+    near, _, n_near = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12, max_distance_m=1e6)
+    assert n_near == n and near.stop_above == true.stop_above and near.grounded_mean == true.grounded_mean
+    from flightapp.errors import UserError
+
+    with pytest.raises(UserError, match="no visible-target sample"):
+        probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12, max_distance_m=-1.0)
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert main(["--data", str(dataset), "--samples", "12"]) == 0

@@ -59,6 +59,7 @@ class Prediction:
     bank: Tensor  # (B,) chosen bank index (router.BANK_NAMES), -1 unrouted
     heatmap: Tensor  # (B, 16, 8) probabilities
     grounded_prob: Tensor  # (B,)
+    target_mask: Tensor | None = None  # (B, 16, 8) calibrated per-cell probabilities, with the mask head
 
     def __iter__(self):  # (actions, stop_prob, bank, heatmap) unpacking, as the API promises
         return iter((self.actions, self.stop_prob, self.bank, self.heatmap))
@@ -184,7 +185,8 @@ class FreqNavModel(nn.Module):
         # odds by w; shifting the logit by log w gives back a calibrated probability for the 0.5 threshold.
         stop_logit = self.action_head.stop_logit(ctx) - math.log(max(self.config.stop_pos_weight, 1.0))
         return Prediction(self.normalizer.denormalize(a.float()), torch.sigmoid(stop_logit),
-                          per.bank, heatmap_probs(per.heatmap_logits), per.grounded_prob(self.config.grounded_source))
+                          per.bank, heatmap_probs(per.heatmap_logits), per.grounded_prob(self.config.grounded_source),
+                          None if per.mask_logits is None else mask_probs(per.mask_logits))
 
     def extra_weight_exclusions(self) -> set[str]:
         """State-dict keys a checkpoint leaves out: a pretrained Qwen's base weights (they load from qwen_path)."""
