@@ -10,6 +10,7 @@ the category in view says both equally often.
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -89,6 +90,6 @@ def main(argv: list[str]) -> int:
     print(f"{n} visible-target samples, {a.checkpoint}")
     print("instruction        grounded>0.5  grounded mean  stop>0.5  mask peak")
     for name, r in (("true", true), ("absent target", swapped)):
-        peak = "        -" if r.mask_peak_mean != r.mask_peak_mean else f"{r.mask_peak_mean:>9.2f}"
+        peak = "        -" if math.isnan(r.mask_peak_mean) else f"{r.mask_peak_mean:>9.2f}"
         print(f"{name:<18} {100 * r.grounded_above:>11.1f}%  {r.grounded_mean:>13.2f}  {100 * r.stop_above:>7.1f}%  {peak}")
     return 0

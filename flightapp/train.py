@@ -367,8 +367,9 @@ def main(argv: list[str]) -> int:
         raise UserError("--negatives must be in [0, 0.9]")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
-                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives, a.film, a.target_mask,
-                     a.grounded_source, a.new_lr, a.grid_mask, a.joint)
+                     a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
+                     film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
+                     grid_mask=a.grid_mask, joint=a.joint)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -262,3 +262,5 @@ def test_mask_heads_train_on_target_cells_and_reach_the_film() -> None:
     assert float(model.forward_train(batch)["grid_mask"].detach()) == 0.0
     with pytest.raises(ValueError, match="target_mask_weight"):
         small(grounded_source="mask")
+    with pytest.raises(ValueError, match="n_bank_tokens"):  # the router's checks still run beside it
+        small(n_bank_tokens=70, n_visual_tokens=110)

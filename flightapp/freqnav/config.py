@@ -116,10 +116,10 @@ class FreqNavConfig:
             if core <= 0 or core % 2:
                 raise ValueError(f"n_visual_tokens - n_bank_tokens = {core} must be positive and even (two views)")
             _core_crop(core // 2)
-        if self.grounded_source == "mask" and self.target_mask_weight <= 0:
-            raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
             if not 0 < self.n_bank_tokens <= GRID * GRID:
                 raise ValueError(f"n_bank_tokens {self.n_bank_tokens} must be in 1..64")
+        if self.grounded_source == "mask" and self.target_mask_weight <= 0:
+            raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
 
     # derived shapes -------------------------------------------------------------------------
     @property

@@ -30,7 +30,13 @@ from torch import Tensor, nn
 from flightapp.freqnav.backbones import make_backbone
 from flightapp.freqnav.config import FreqNavConfig
 from flightapp.freqnav.dit import ActionHead
-from flightapp.freqnav.grounding import GroundingQueries, heatmap_loss, heatmap_probs, mask_probs, target_mask_loss
+from flightapp.freqnav.grounding import (
+    GroundingQueries,
+    heatmap_loss,
+    heatmap_probs,
+    mask_probs,
+    target_mask_loss,
+)
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
 from flightapp.freqnav.router import FrequencyTokenRouter
 
