@@ -136,7 +136,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
                           float(rng.normal(-math.radians(1.5) * speed, math.radians(2.5))), yaw)
         front, down = rig.render(pos, q)
         masks = rig.target_masks(pos, q)
-        pixels = int(masks[0].sum() + masks[1].sum()) if world.target is not None else 0
+        pixels = int(masks[0].sum() + masks[1].sum())  # all-False masks when the world has no target
         area = rough
         if job.search and rough is None:
             if search is None:

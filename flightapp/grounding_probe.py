@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -66,8 +66,7 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
 
 
 def _mean(parts: list[tuple[int, HeadRates]], n: int) -> HeadRates:
-    return HeadRates(*(sum(k * getattr(r, f) for k, r in parts) / n
-                       for f in ("grounded_above", "grounded_mean", "stop_above", "mask_peak_mean")))
+    return HeadRates(*(sum(k * getattr(r, f.name) for k, r in parts) / n for f in fields(HeadRates)))
 
 
 def main(argv: list[str]) -> int:

@@ -204,8 +204,11 @@ def train(args: TrainArgs) -> Path:
         if args.grounded_source:
             changes["grounded_source"] = args.grounded_source
         if args.init is not None:
+            from safetensors import safe_open
+
             model = load_checkpoint(args.init, config_changes=changes or None)
-            new_names = set(model.state_dict()) - set(load_checkpoint(args.init).state_dict())
+            with safe_open(str(args.init / "model.safetensors"), framework="pt") as f:
+                new_names = set(model.state_dict()) - set(f.keys()) - model.extra_weight_exclusions()
         elif args.preset not in PRESETS:
             raise UserError(f"unknown preset {args.preset!r} (choose from {', '.join(PRESETS)})")
         else:
