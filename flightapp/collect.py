@@ -23,6 +23,8 @@ and shards `shard-NNNNN.npz` (numpy, no pickle) with, for N samples:
   target_mask             float32 (N, 16, 8) 1 where a cell of the stacked views (front on top, 8x8
                                              cells of 28 px each) shows the target; optional (older
                                              shards lack it)
+  pair_cells              uint64 (N, 16, 8)  per cell, bit referents.pair_bit(colour, category) set
+                                             where an object of that pair is visible; optional
   episode, step           int32 (N,)
 """
 
@@ -98,6 +100,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     from flightapp.freqnav.inputs import ActionNormalizer, history_vector
     from flightapp.mcap_log import encode_jpeg
     from flightapp.policy import Observation
+    from flightapp.referents import pair_cells_grid
     from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
     from mission.search import SearchPlan, parse_compass
     from mission.spec import direction_prior
@@ -128,6 +131,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     vel = np.zeros(3)
     out: dict[str, list[Any]] = {k: [] for k in ("front", "down", "instruction", "state", "history", "action",
                                                  "stop", "heatmap", "target_visible", "target_distance", "target_mask",
+                                                 "pair_cells",
                                                  "step")}
     acquired = False
     for t in range(job.max_steps):
@@ -135,7 +139,8 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         q = euler_to_quat(float(rng.normal(0, math.radians(2.5))),
                           float(rng.normal(-math.radians(1.5) * speed, math.radians(2.5))), yaw)
         front, down = rig.render(pos, q)
-        masks = rig.target_masks(pos, q)
+        labels = rig.label_images(pos, q)
+        masks = rig.target_masks(pos, q, labels)
         pixels = int(masks[0].sum() + masks[1].sum())  # all-False masks when the world has no target
         area = rough
         if job.search and rough is None:
@@ -172,6 +177,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         out["target_visible"].append(1.0 if visible else 0.0)
         out["target_distance"].append(label.distance_m)
         out["target_mask"].append(target_mask_grid(*masks))
+        out["pair_cells"].append(pair_cells_grid(*labels, world.objects))
         out["step"].append(t)
         if label.stop:
             break
@@ -201,6 +207,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
         "target_visible": np.array(out["target_visible"], dtype=np.float32),
         "target_distance": np.array(out["target_distance"], dtype=np.float32),
         "target_mask": np.stack(out["target_mask"]).astype(np.float32),
+        "pair_cells": np.stack(out["pair_cells"]).astype(np.uint64),
         "episode": np.full(n, job.index, dtype=np.int32),
         "step": np.array(out["step"], dtype=np.int32),
     }

@@ -4,7 +4,9 @@ Open loop, on `flightapp collect` shards: the same visible-target samples are sh
 their own instruction and once with it swapped for a colour-category pair that exists nowhere in the
 episode's world (the absent-target negatives of `flightapp train --negatives`). A model that reads
 the description says "grounded" and "stop" far less often on the second pass; one that grounds only
-the category in view says both equally often.
+the category in view says both equally often. On shards with ``pair_cells`` a third pass names
+another object in view (a distractor of the same colour or category): a model that binds the words
+moves its target mask onto that object's cells.
 """
 
 from __future__ import annotations
@@ -27,27 +29,36 @@ class HeadRates:
     grounded_mean: float
     stop_above: float
     mask_peak_mean: float  # the target-mask head's highest cell probability (nan without the head)
+    mask_on_named: float  # share whose highest mask cell shows the named object (nan: no head / none named)
 
 
 def _rates(model, batch: dict) -> HeadRates:  # type: ignore[no-untyped-def]
     pred = model.predict(batch)
     g, s = pred.grounded_prob.float().cpu().numpy(), pred.stop_prob.float().cpu().numpy()
-    peak = float("nan") if pred.target_mask is None else float(pred.target_mask.flatten(1).max(-1).values.mean())
-    return HeadRates(float((g > 0.5).mean()), float(g.mean()), float((s > 0.5).mean()), peak)
+    peak = on_named = float("nan")
+    if pred.target_mask is not None:
+        cells = pred.target_mask.flatten(1)
+        peak = float(cells.max(-1).values.mean())
+        named = batch["target_mask"].reshape(len(g), -1)
+        if named.any():  # an absent target has no cells to be on
+            on_named = float(named[np.arange(len(g)), cells.argmax(-1).cpu().numpy()].mean())
+    return HeadRates(float((g > 0.5).mean()), float(g.mean()), float((s > 0.5).mean()), peak, on_named)
 
 
 def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
-          batch_size: int = 32, max_distance_m: float = float("inf")) -> tuple[HeadRates, HeadRates, int]:
-    """(rates with the true instruction, rates with the absent-target one, samples used)."""
+          batch_size: int = 32, max_distance_m: float = float("inf")) -> dict[str, tuple[HeadRates, int]]:
+    """{pass: (rates, samples)} for "true", "absent target" (on the same samples) and, where the
+    shards label the objects in view, "other in view"."""
     from flightapp.freqnav.checkpoint import load_checkpoint
     from flightapp.train import ShardDataset
 
     ds = ShardDataset(data, negatives=1.0)
+    others = ShardDataset(data, referents=1.0) if ds.arrays["has_pairs"].any() else None
     model = load_checkpoint(checkpoint)
     visible = np.nonzero((ds.arrays["target_visible"] > 0.5) & (ds.arrays["target_distance"] <= max_distance_m))[0]
     rng = np.random.default_rng(seed)
     idx = rng.choice(visible, min(samples, len(visible)), replace=False)
-    true_parts, swapped_parts = [], []
+    true_parts, swapped_parts, other_parts = [], [], []
     for start in range(0, len(idx), batch_size):
         chunk = idx[start:start + batch_size]
         swapped = ds.batch(chunk, rng)
@@ -59,14 +70,30 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
                    for k, v in swapped.items() if k != "negative"}
         true_parts.append((int(keep.sum()), _rates(model, plain)))
         swapped_parts.append((int(keep.sum()), _rates(model, swapped)))
+        if others is not None:
+            other = others.batch(chunk[keep], rng)
+            named = other.pop("negative")
+            if named.any():
+                other = {k: (v[named] if isinstance(v, np.ndarray) else [x for x, m in zip(v, named) if m])
+                         for k, v in other.items()}
+                other_parts.append((int(named.sum()), _rates(model, other)))
     n = sum(k for k, _ in true_parts)
     if n == 0:
         raise UserError("no visible-target sample whose world allows an absent-target instruction")
-    return _mean(true_parts, n), _mean(swapped_parts, n), n
+    out = {"true": (_mean(true_parts), n), "absent target": (_mean(swapped_parts), n)}
+    if other_parts:
+        out["other in view"] = (_mean(other_parts), sum(k for k, _ in other_parts))
+    return out
 
 
-def _mean(parts: list[tuple[int, HeadRates]], n: int) -> HeadRates:
-    return HeadRates(*(sum(k * getattr(r, f.name) for k, r in parts) / n for f in fields(HeadRates)))
+def _mean(parts: list[tuple[int, HeadRates]]) -> HeadRates:
+    """Sample-weighted means; a part whose field is nan (nothing to measure there) is left out."""
+    def avg(name: str) -> float:
+        vals = [(k, getattr(r, name)) for k, r in parts if not math.isnan(getattr(r, name))]
+        n = sum(k for k, _ in vals)
+        return sum(k * v for k, v in vals) / n if n else float("nan")
+
+    return HeadRates(*(avg(f.name) for f in fields(HeadRates)))
 
 
 def main(argv: list[str]) -> int:
@@ -84,11 +111,12 @@ def main(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if a.samples < 1:
         raise UserError("--samples must be at least 1")
-    true, swapped, n = probe(Path(a.checkpoint), [Path(d) for d in a.data], a.samples, a.seed,
-                             max_distance_m=a.max_distance)
-    print(f"{n} visible-target samples, {a.checkpoint}")
-    print("instruction        grounded>0.5  grounded mean  stop>0.5  mask peak")
-    for name, r in (("true", true), ("absent target", swapped)):
+    passes = probe(Path(a.checkpoint), [Path(d) for d in a.data], a.samples, a.seed, max_distance_m=a.max_distance)
+    print(f"{passes['true'][1]} visible-target samples, {a.checkpoint}")
+    print("instruction          n  grounded>0.5  grounded mean  stop>0.5  mask peak  mask on named")
+    for name, (r, n) in passes.items():
         peak = "        -" if math.isnan(r.mask_peak_mean) else f"{r.mask_peak_mean:>9.2f}"
-        print(f"{name:<18} {100 * r.grounded_above:>11.1f}%  {r.grounded_mean:>13.2f}  {100 * r.stop_above:>7.1f}%  {peak}")
+        on = "            -" if math.isnan(r.mask_on_named) else f"{100 * r.mask_on_named:>12.1f}%"
+        print(f"{name:<15} {n:>6}  {100 * r.grounded_above:>11.1f}%  {r.grounded_mean:>13.2f}  "
+              f"{100 * r.stop_above:>7.1f}%  {peak}  {on}")
     return 0

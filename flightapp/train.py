@@ -37,14 +37,21 @@ class ShardDataset:
     collection seed), so target-visible and stop are 0 and there is no heatmap target; the action
     (unknown for such a target) is left out of the flow loss. Without them the model learns that the
     object of the named category in view is the target, whatever its colour.
+
+    ``referents`` > 0 (shards with ``pair_cells``; flightapp/referents.py) rewrites that share of the
+    rest to name another object in view: target-visible 1, its cells as the target mask, no heatmap,
+    stop or flow label (the expert flew to the real target). Stage 1 only, as it labels perception.
+    Both kinds are flagged ``negative`` (no expert action for the instruction as rewritten).
     """
 
-    def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0, negatives: float = 0.0) -> None:
+    def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0, negatives: float = 0.0,
+                 referents: float = 0.0) -> None:
         dirs = [Path(d) for d in (directories if isinstance(directories, list) else [directories])]
         shards = [(d, s) for d in dirs for s in sorted(d.glob("shard-*.npz"))]
         if not shards:
             raise UserError(f"no shard-*.npz in {', '.join(map(str, dirs))} (run flightapp collect first)")
         self.negatives = negatives
+        self.referents = referents
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
@@ -64,6 +71,10 @@ class ShardDataset:
                 has = "target_mask" in z.files
                 arrays.setdefault("target_mask", []).append(z["target_mask"] if has else np.zeros((n, 16, 8), np.float32))
                 arrays.setdefault("has_mask", []).append(np.full(n, float(has), np.float32))
+                has_pairs = "pair_cells" in z.files
+                arrays.setdefault("pair_cells", []).append(z["pair_cells"] if has_pairs
+                                                           else np.zeros((n, 16, 8), np.uint64))
+                arrays.setdefault("has_pairs", []).append(np.full(n, has_pairs))
                 splits.extend([split_of[d]] * n)
         self.arrays = {k: np.concatenate(v) for k, v in arrays.items()}
         self._split = splits
@@ -90,8 +101,10 @@ class ShardDataset:
             self._worlds[key] = scenario.world() if ok else None
         return self._worlds[key]
 
-    def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, Any]:
-        """Decoded samples idx; with `rng` and `negatives` > 0, some become absent-target negatives."""
+    def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None,
+              referents: bool = True) -> dict[str, Any]:
+        """Decoded samples idx; with `rng`, some become absent-target negatives (``negatives`` > 0)
+        and, unless ``referents`` is False, referent samples (``self.referents`` > 0)."""
         import cv2
 
         def decode(buf: bytes) -> np.ndarray:
@@ -121,7 +134,35 @@ class ShardDataset:
             out["target_mask"][negative] = 0.0  # the named object is in no cell: a label, whatever the shard
             out["has_mask"][negative] = 1.0
             out["negative"] = negative
+        if rng is not None and referents and self.referents > 0:
+            self._add_referents(idx, out, rng)
         return out
+
+    def _add_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
+        from flightapp.referents import pair_mask, visible_pairs
+        from sim.scenario import parse_target, retarget_instruction
+
+        negative = out.get("negative", np.zeros(len(idx), dtype=bool))
+        referent = np.zeros(len(idx), dtype=bool)
+        for j, i in enumerate(idx):
+            if negative[j] or not self.arrays["has_pairs"][i] or rng.uniform() >= self.referents:
+                continue
+            cells = self.arrays["pair_cells"][i]
+            own = parse_target(out["instruction"][j])
+            others = [p for p in visible_pairs(cells) if p != own]
+            if not others:
+                continue
+            colour, category = others[int(rng.integers(len(others)))]
+            rewritten = retarget_instruction(out["instruction"][j], colour, category)
+            if rewritten is None:
+                continue
+            out["instruction"][j], referent[j] = rewritten, True
+            out["target_mask"][j] = pair_mask(cells, colour, category)
+        out["stop"][referent] = 0.0  # not learnt from (stage 1), but no stale label either
+        out["target_visible"][referent] = 1.0
+        out["heatmap"][referent] = 0.0
+        out["has_mask"][referent] = 1.0
+        out["negative"] = negative | referent
 
 
 def _collected_split(directory: Path) -> str:
@@ -153,6 +194,7 @@ class TrainArgs:
     init: Path | None = None  # fine-tune from this checkpoint's weights and config (e.g. after DAgger)
     stop_radius_m: float = 0.0  # widen the stop label (ShardDataset)
     negatives: float = 0.0  # share of absent-target negatives per batch (ShardDataset)
+    referents: float = 0.0  # share of the rest rewritten to name another object in view (stage 1)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
@@ -184,7 +226,7 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    data = ShardDataset(args.data, args.stop_radius_m, args.negatives)
+    data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents)
     out = args.out
     state_path = out / "train_state.json"
     new_names: set[str] = set()  # parameters --init's checkpoint lacks (they train at --new-lr)
@@ -243,7 +285,8 @@ def train(args: TrainArgs) -> Path:
             idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world)
             # Noise (Gumbel, flow time, eps) is a function of (seed, stage, step, rank) too: resumes are exact.
             torch.manual_seed(((args.seed * 7 + stage) * 1_000_003 + state["step"]) * 16 + rank)
-            batch = data.batch(idx, np.random.default_rng([args.seed, stage, state["step"], rank]))
+            batch = data.batch(idx, np.random.default_rng([args.seed, stage, state["step"], rank]),
+                               referents=stage == 1)
             # Under DDP the gradient all-reduce hooks into the wrapper's forward (= forward_train).
             losses = net(batch) if distributed else model.forward_train(batch)
             opt.zero_grad(set_to_none=True)
@@ -293,7 +336,8 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "data": ",".join(map(str, args.data)) if isinstance(args.data, list) else str(args.data),
             "init": str(args.init) if args.init else None, "stop_radius_m": args.stop_radius_m, "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
-            "new_lr": args.new_lr, "negatives": args.negatives, "joint": args.joint,
+            "new_lr": args.new_lr, "negatives": args.negatives, "referents": args.referents,
+            "joint": args.joint,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -337,6 +381,9 @@ def main(argv: list[str]) -> int:
                    help="also label stop within this horizontal distance of the target (m; 0 = expert's)")
     p.add_argument("--negatives", type=float, default=0.0,
                    help="share of each batch turned into absent-target negatives (0..0.9; see ShardDataset)")
+    p.add_argument("--referents", type=float, default=0.0,
+                   help="share of the rest rewritten to name another object in view, with its cells as the "
+                        "target mask (stage 1; shards with pair_cells; see ShardDataset)")
     p.add_argument("--film", action="store_true",
                    help="FiLM-condition the tiny vision encoder on the instruction (new, or added to --init)")
     p.add_argument("--target-mask", type=float, default=0.0,
@@ -368,11 +415,15 @@ def main(argv: list[str]) -> int:
         raise UserError("--stop-radius must be in [0, 20) m (the success radius)")
     if not 0 <= a.negatives <= 0.9:
         raise UserError("--negatives must be in [0, 0.9]")
+    if not 0 <= a.referents <= 0.9:
+        raise UserError("--referents must be in [0, 0.9]")
+    if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
+        raise UserError("--referents labels the target mask: add --target-mask W (or --grid-mask W)")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
-                     grid_mask=a.grid_mask, joint=a.joint)
+                     grid_mask=a.grid_mask, joint=a.joint, referents=a.referents)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -346,18 +346,22 @@ class CameraRig:
         front, down = self.target_masks(position_ned, quaternion)
         return int(np.count_nonzero(front)), int(np.count_nonzero(down))
 
-    def target_masks(self, position_ned: np.ndarray, quaternion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(front, down) boolean images, True where the target is visible (occlusion included)."""
-        masks = []
-        for which in ("front", "down"):
-            if self.target_label == 0:
-                cam = self.cameras[which]
-                masks.append(np.zeros((cam.height, cam.width), bool))
-                continue
-            labels = self.render_view(which, position_ned, quaternion, labels=True)[1]
-            assert labels is not None
-            masks.append(labels == self.target_label)
-        return masks[0], masks[1]
+    def target_masks(self, position_ned: np.ndarray, quaternion: np.ndarray,
+                     labels: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(front, down) boolean images, True where the target is visible (occlusion included);
+        ``labels`` (from label_images at the same pose) saves rendering them again."""
+        if self.target_label == 0:
+            return tuple(np.zeros((self.cameras[w].height, self.cameras[w].width), bool)  # type: ignore[return-value]
+                         for w in ("front", "down"))
+        front, down = labels if labels is not None else self.label_images(position_ned, quaternion)
+        return front == self.target_label, down == self.target_label
+
+    def label_images(self, position_ned: np.ndarray, quaternion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(front, down) uint16 label images: 0 = ground/sky, i + 1 = self.boxes[i] (occlusion included)."""
+        front = self.render_view("front", position_ned, quaternion, labels=True)[1]
+        down = self.render_view("down", position_ned, quaternion, labels=True)[1]
+        assert front is not None and down is not None
+        return front, down
 
     def render_view(
         self, which: str, position_ned: np.ndarray, quaternion: np.ndarray, labels: bool = False

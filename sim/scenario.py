@@ -434,8 +434,18 @@ def absent_target_instruction(instruction: str, world: World, split: str, rng: n
     if not swaps:
         return None
     c, k = swaps[int(rng.integers(len(swaps)))]
-    out = re.sub(rf"\b{colour}\b", c, instruction, count=1)
-    return re.sub(rf"\b{category}\b", k, out, count=1)
+    return retarget_instruction(instruction, c, k)
+
+
+def retarget_instruction(instruction: str, colour: str, category: str) -> str | None:
+    """The instruction with its colour and category words replaced by these (same template), or None
+    when its own words are not the canonical ones the replacement needs (synonyms, plurals)."""
+    old_colour, old_category = parse_target(instruction)
+    if old_colour is None or old_category is None:
+        return None
+    out = re.sub(rf"\b{old_colour}\b", colour, instruction, count=1)
+    out = re.sub(rf"\b{old_category}\b", category, out, count=1)
+    return out if parse_target(out) == (colour, category) else None
 
 
 def random_scenario(rng_or_seed: np.random.Generator | int, split: str = "seen") -> Scenario:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -82,6 +83,58 @@ def test_absent_target_negatives_name_nothing_in_the_world_and_carry_no_target(d
     assert [b["instruction"][j] for j in np.nonzero(keep)[0]] == [plain["instruction"][j] for j in np.nonzero(keep)[0]]
 
 
+def test_pair_cells_mark_every_object_in_view_and_agree_with_the_target_mask(dataset: Path) -> None:
+    from flightapp.referents import pair_cells_grid, pair_mask, visible_pairs
+    from sim.scenario import parse_target
+    from sim.world import WorldObject
+
+    data = ShardDataset(dataset)
+    cells = data.arrays["pair_cells"]
+    assert cells.dtype == np.uint64 and cells.shape == (len(data), 16, 8) and data.arrays["has_pairs"].all()
+    for j in range(len(data)):
+        colour, category = parse_target(str(data.arrays["instruction"][j]))
+        assert np.array_equal(pair_mask(cells[j], colour, category), data.arrays["target_mask"][j])
+    assert max(len(visible_pairs(c)) for c in cells) >= 2  # the distractors are labelled too
+    objs = (WorldObject("truck", "red", 0, 0, 0, 1, 1, 1, True), WorldObject("car", "blue", 0, 0, 0, 1, 1, 1))
+    front, down = np.zeros((224, 224), np.uint16), np.zeros((224, 224), np.uint16)
+    front[0, 0], front[30, 200], down[223, 0], down[100, 100] = 1, 2, 2, 9  # label 9: clutter, not an object
+    grid = pair_cells_grid(front, down, objs)
+    assert visible_pairs(grid) == [("red", "truck"), ("blue", "car")]
+    assert pair_mask(grid, "red", "truck").sum() == 1 and pair_mask(grid, "red", "truck")[0, 0] == 1
+    blue = pair_mask(grid, "blue", "car")
+    assert blue.sum() == 2 and blue[1, 7] == 1 and blue[8 + 7, 0] == 1
+
+
+def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path) -> None:
+    from flightapp.referents import pair_mask, visible_pairs
+    from sim.scenario import parse_target
+
+    data = ShardDataset([dataset], referents=0.9)
+    idx = np.arange(len(data))
+    plain = data.batch(idx)
+    b = data.batch(idx, np.random.default_rng(0))
+    ref = b["negative"]
+    assert ref.mean() > 0.3
+    for j in np.nonzero(ref)[0]:
+        own, named = parse_target(plain["instruction"][j]), parse_target(b["instruction"][j])
+        assert named != own and named in visible_pairs(data.arrays["pair_cells"][j])
+        assert np.array_equal(b["target_mask"][j], pair_mask(data.arrays["pair_cells"][j], *named))
+        assert b["target_mask"][j].any()
+    assert b["target_visible"][ref].all() and not b["stop"][ref].any() and not b["heatmap"][ref].any()
+    for key in ("stop", "target_visible", "heatmap", "target_mask"):
+        assert np.array_equal(b[key][~ref], plain[key][~ref])
+    stage2 = data.batch(idx, np.random.default_rng(0), referents=False)  # stage 2 learns stop/flow: none there
+    assert stage2["instruction"] == plain["instruction"]
+
+
+def test_retarget_instruction_keeps_the_template_and_refuses_what_it_cannot_rewrite() -> None:
+    from sim.scenario import retarget_instruction
+
+    assert retarget_instruction("find the red truck and land on it", "blue", "car") == "find the blue car and land on it"
+    assert retarget_instruction("land on the red lorry", "blue", "car") is None  # a synonym it cannot replace
+    assert retarget_instruction("land on it", "blue", "car") is None
+
+
 def test_negatives_are_left_out_of_the_flow_loss(dataset: Path) -> None:
     import torch
 
@@ -104,23 +157,31 @@ def test_negatives_are_left_out_of_the_flow_loss(dataset: Path) -> None:
     assert flow(moved) != pytest.approx(flow(b), rel=1e-3)
 
 
-def test_probe_shows_both_passes_on_the_same_samples_and_the_cli_prints_them(dataset: Path) -> None:
+def test_probe_shows_the_passes_on_the_same_samples_and_the_cli_prints_them(dataset: Path, tmp_path: Path) -> None:
     import contextlib
     import io
 
     from flightapp.grounding_probe import main, probe
     from flightapp.policies import SHIPPED_CHECKPOINTS
 
-    true, swapped, n = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12)
-    assert 0 < n <= 12
-    for r in (true, swapped):
+    passes = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12)
+    (true, n), (swapped, n_swapped) = passes["true"], passes["absent target"]
+    assert 0 < n <= 12 and n_swapped == n and "other in view" in passes  # the shards label the objects in view
+    for r, _ in passes.values():
         assert 0.0 <= r.grounded_above <= 1.0 and 0.0 <= r.grounded_mean <= 1.0 and 0.0 <= r.stop_above <= 1.0
-    # the two passes differ only in the instruction, so a text-blind model would score them equally;
+    # the passes differ only in the instruction, so a text-blind model would score them equally;
     # the shipped model is not entirely text-blind: its mean grounded probability moves
     assert true.grounded_mean != swapped.grounded_mean
     assert true.mask_peak_mean != true.mask_peak_mean  # nan: the shipped checkpoint has no mask head
-    near, _, n_near = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12, max_distance_m=1e6)
-    assert n_near == n and near.stop_above == true.stop_above and near.grounded_mean == true.grounded_mean
+    near = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12, max_distance_m=1e6)["true"]
+    assert near[1] == n and near[0].stop_above == true.stop_above and near[0].grounded_mean == true.grounded_mean
+    # with a mask head: its peak on the named object's cells is measured on the passes that name one
+    tuned = tmp_path / "mask"
+    train(TrainArgs(dataset, tuned, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1, target_mask=1.0))
+    masked = probe(tuned, [dataset], samples=12)
+    for name in ("true", "other in view"):
+        assert 0.0 <= masked[name][0].mask_on_named <= 1.0
+    assert masked["absent target"][0].mask_on_named != masked["absent target"][0].mask_on_named  # nan: nothing named
     from flightapp.errors import UserError
 
     with pytest.raises(UserError, match="no visible-target sample"):
@@ -130,7 +191,7 @@ def test_probe_shows_both_passes_on_the_same_samples_and_the_cli_prints_them(dat
         assert main(["--data", str(dataset), "--samples", "12"]) == 0
     lines = buf.getvalue().splitlines()
     assert lines[0].startswith(f"{n} visible-target samples") and lines[2].startswith("true")
-    assert lines[3].startswith("absent target")
+    assert lines[3].startswith("absent target") and lines[4].startswith("other in view")
 
 
 def test_fine_tuning_starts_from_the_init_checkpoint(dataset: Path, tmp_path: Path) -> None:
@@ -151,9 +212,10 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
     train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
     tuned = tmp_path / "tuned"
     train(TrainArgs(dataset, tuned, stage1_steps=3, stage2_steps=0, batch_size=4, threads=1, init=base, film=True,
-                    target_mask=1.0, grounded_source="mask", new_lr=1e-2))
+                    target_mask=1.0, grounded_source="mask", new_lr=1e-2, referents=0.5))
     before, after = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
     cfg = load_checkpoint(tuned).config
+    assert json.loads((tuned / "meta.json").read_text())["referents"] == 0.5
     assert cfg.film and cfg.target_mask_weight == 1.0 and cfg.grounded_source == "mask"
     added = sorted(set(after) - set(before))
     assert added and all(k.startswith(("backbone.vision.film.", "grounding.mask_head.")) for k in added)
@@ -161,7 +223,6 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
     assert np.abs(film_out).max() > 1e-3  # moved off its zero init (at 1e-2 it moves ~1e-2 a step)
     old = before["backbone.encoder.layers.0.linear1.weight"]
     assert np.abs(after["backbone.encoder.layers.0.linear1.weight"] - old).max() < 1e-3  # --lr 1e-4: ~3e-4
-    import json
     history = json.loads((tuned / "train_state.json").read_text())["history"]
     assert history and "target_mask" in history[-1]
 

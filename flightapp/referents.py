@@ -1,0 +1,52 @@
+"""Referring-expression labels: which colour-category pairs each cell of the stacked views shows.
+
+`flightapp collect` stores, per sample, a (16, 8) uint64 grid (front on top, 8 x 8 cells of 28 px per
+view, the grounding queries' grid) whose bit ``pair_bit(colour, category)`` is set where an object of
+that colour and category has a visible pixel in the cell. Training turns a share of each batch into
+*referent* samples: the instruction is rewritten to name another object in view, and the target
+mask becomes that object's cells. One image then teaches "the red car is here, the blue car is
+there", the binding of words to objects that a from-scratch encoder does not get from one target
+per episode.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim.world import CATEGORIES, COLOUR_NAMES, WorldObject
+
+PAIRS: tuple[tuple[str, str], ...] = tuple((c, k) for c in COLOUR_NAMES for k in CATEGORIES)
+if len(PAIRS) > 64:  # one uint64 bit per pair
+    raise RuntimeError(f"{len(PAIRS)} colour-category pairs do not fit a uint64 cell")
+
+
+def pair_bit(colour: str, category: str) -> int:
+    """The bit of a colour-category pair in a cell (ValueError for words outside the vocabulary)."""
+    return PAIRS.index((colour, category))
+
+
+def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObject, ...],
+                    cols: int = 8) -> np.ndarray:
+    """(16, 8) uint64 from the two label images (0 = none, i + 1 = objects[i]; larger labels are
+    clutter and ignored): each cell ORs the bits of the objects with a visible pixel in it."""
+    bits = np.zeros(len(objects) + 1, np.uint64)
+    for i, o in enumerate(objects):
+        bits[i + 1] = np.uint64(1) << np.uint64(pair_bit(o.colour, o.category))
+    out = []
+    for lab in (front, down):
+        h, w = lab.shape
+        cell = np.where(lab <= len(objects), lab, 0).astype(np.intp)
+        out.append(np.bitwise_or.reduce(bits[cell].reshape(cols, h // cols, cols, w // cols), axis=(1, 3)))
+    return np.concatenate(out)
+
+
+def visible_pairs(cells: np.ndarray) -> list[tuple[str, str]]:
+    """The colour-category pairs with a pixel in any cell of one sample's (16, 8) grid."""
+    union = int(np.bitwise_or.reduce(cells.ravel()))
+    return [p for b, p in enumerate(PAIRS) if union >> b & 1]
+
+
+def pair_mask(cells: np.ndarray, colour: str, category: str) -> np.ndarray:
+    """(16, 8) float32: 1 where the pair has a visible pixel (the target-mask label for it)."""
+    bit = np.uint64(pair_bit(colour, category))
+    return ((cells >> bit) & np.uint64(1)).astype(np.float32)
