@@ -195,6 +195,7 @@ class TrainArgs:
     stop_radius_m: float = 0.0  # widen the stop label (ShardDataset)
     negatives: float = 0.0  # share of absent-target negatives per batch (ShardDataset)
     referents: float = 0.0  # share of the rest rewritten to name another object in view (stage 1)
+    grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
@@ -243,6 +244,8 @@ def train(args: TrainArgs) -> Path:
             changes["target_mask_weight"] = args.target_mask
         if args.grid_mask > 0:
             changes["grid_mask_weight"] = args.grid_mask
+        if args.grid_mask_queries:
+            changes["grid_mask_to_queries"] = True
         if args.grounded_source:
             changes["grounded_source"] = args.grounded_source
         if args.init is not None:
@@ -392,6 +395,8 @@ def main(argv: list[str]) -> int:
                    help="add the target-mask head on the view grids (before the router) with this loss weight")
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
+    p.add_argument("--grid-mask-queries", action="store_true",
+                   help="each grounding query also gets its cell's grid-mask logit (needs a grid mask head)")
     p.add_argument("--new-lr", type=float, help="learning rate of modules --init lacks (default: --lr)")
     p.add_argument("--joint", action="store_true",
                    help="stage 1 trains the whole model on all losses (not the preprint's split; stage 2 follows)")
@@ -423,7 +428,8 @@ def main(argv: list[str]) -> int:
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
-                     grid_mask=a.grid_mask, joint=a.joint, referents=a.referents)
+                     grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
+                     grid_mask_queries=a.grid_mask_queries)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -264,3 +264,34 @@ def test_mask_heads_train_on_target_cells_and_reach_the_film() -> None:
         small(grounded_source="mask")
     with pytest.raises(ValueError, match="n_bank_tokens"):  # the router's checks still run beside it
         small(n_bank_tokens=70, n_visual_tokens=110)
+
+
+def test_grid_mask_to_queries_starts_as_identity_and_carries_the_grid_mask_into_the_queries(tmp_path: Path) -> None:
+    """Added to a checkpoint with a grid head, the zero vector changes nothing; once it is non-zero,
+    the query states depend on the grid mask, and the query losses train the vector and the grid head."""
+    torch.manual_seed(0)
+    model = FreqNavModel(small(target_mask_weight=1.0, grid_mask_weight=1.0)).eval()
+    path = save_checkpoint(model, tmp_path / "ck")
+    fed = load_checkpoint(path, config_changes={"grid_mask_to_queries": True}).eval()
+    batch = make_batch(3, seed=5)
+    a = model.predict(batch, generator=torch.Generator().manual_seed(1))
+    b = fed.predict(batch, generator=torch.Generator().manual_seed(1))
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+    from flightapp.freqnav.inputs import to_tensors
+
+    with torch.no_grad():
+        fed.grid_mask_query.fill_(0.5)
+        before = fed.perceive(to_tensors(batch, fed.device), stochastic=False).q_states
+        fed.grid_mask_head.bias += 2.0  # another grid mask, same everything else
+        after = fed.perceive(to_tensors(batch, fed.device), stochastic=False).q_states
+    assert not torch.allclose(before, after)
+    fed.set_stage(1).train()
+    mask = np.zeros((3, 16, 8), np.float32)
+    mask[:, 9, 2] = 1.0
+    batch.update(target_mask=mask, has_mask=np.ones(3, np.float32))
+    out = fed.forward_train(batch)
+    out["target_mask"].backward()  # the query head's loss alone
+    assert fed.grid_mask_query.grad.abs().sum() > 0 and fed.grid_mask_head.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="grid_mask_weight"):
+        small(grid_mask_to_queries=True)

@@ -100,6 +100,11 @@ class FreqNavConfig:
     # > 0 adds a training-only target-mask head straight on the two 8x8 view grids (before the router):
     # the shortest gradient path from "which cell holds the named object" into the (FiLM) vision encoder
     grid_mask_weight: float = 0.0
+    # Not in the preprint: each grounding query also gets its cell's grid-mask logit (times a learned,
+    # zero-initialised vector), so "the named object is in this cell" reaches the query states, the
+    # stop head and the DiT directly instead of through the low-passed routed tokens (session 6 probe:
+    # the grid head binds words to objects ~5x more often than the query head)
+    grid_mask_to_queries: bool = False
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
@@ -118,6 +123,8 @@ class FreqNavConfig:
             _core_crop(core // 2)
             if not 0 < self.n_bank_tokens <= GRID * GRID:
                 raise ValueError(f"n_bank_tokens {self.n_bank_tokens} must be in 1..64")
+        if self.grid_mask_to_queries and self.grid_mask_weight <= 0:
+            raise ValueError("grid_mask_to_queries needs grid_mask_weight > 0 (the grid mask head)")
         if self.grounded_source == "mask" and self.target_mask_weight <= 0:
             raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
 

@@ -81,6 +81,7 @@ class FreqNavModel(nn.Module):
         self.grounding = GroundingQueries(config, h, self.backbone.embed_scale)
         self.action_head = ActionHead(config, h)
         self.grid_mask_head = nn.Linear(h, 1) if config.grid_mask_weight > 0 else None
+        self.grid_mask_query = nn.Parameter(torch.zeros(h)) if config.grid_mask_to_queries else None
         self.normalizer = ActionNormalizer(config)
         self.stage = 0
         self.set_stage(0)
@@ -96,6 +97,7 @@ class FreqNavModel(nn.Module):
 
     def perception_parameters(self) -> list[nn.Parameter]:
         extra = list(self.grid_mask_head.parameters()) if self.grid_mask_head is not None else []
+        extra += [self.grid_mask_query] if self.grid_mask_query is not None else []
         return [*self.backbone.perception_parameters(), *self.router.parameters(), *self.grounding.parameters(),
                 *extra]
 
@@ -122,10 +124,12 @@ class FreqNavModel(nn.Module):
         front, down = self.backbone.encode_vision(stacked, text)
         routed = self.router(front, down, text.pooled, stochastic=stochastic)
         queries = self.grounding.embeddings(stacked.shape[0])
-        q = self.backbone.forward_sequence(routed.tokens, text, queries).float()
         grid_mask = None
         if self.grid_mask_head is not None:
             grid_mask = self.grid_mask_head(torch.cat([front, down], dim=1)).squeeze(-1).float()  # front rows on top
+            if self.grid_mask_query is not None:  # query k sits on cell k of the same 16 x 8 grid
+                queries = queries + grid_mask.flatten(1)[..., None].to(queries.dtype) * self.grid_mask_query
+        q = self.backbone.forward_sequence(routed.tokens, text, queries).float()
         return Perception(q, routed.bank, routed.probs, self.grounding.heatmap_logits(q),
                           self.grounding.grounded_logit(q), self.grounding.mask_logits(q), grid_mask)
 
