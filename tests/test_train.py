@@ -172,7 +172,8 @@ def test_probe_shows_the_passes_on_the_same_samples_and_the_cli_prints_them(data
     # the passes differ only in the instruction, so a text-blind model would score them equally;
     # the shipped model is not entirely text-blind: its mean grounded probability moves
     assert true.grounded_mean != swapped.grounded_mean
-    assert true.mask_peak_mean != true.mask_peak_mean  # nan: the shipped checkpoint has no mask head
+    has_mask_head = load_checkpoint(SHIPPED_CHECKPOINTS["freqnav"]).config.target_mask_weight > 0
+    assert (true.mask_peak_mean == true.mask_peak_mean) == has_mask_head  # nan without a mask head
     near = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12, max_distance_m=1e6)["true"]
     assert near[1] == n and near[0].stop_above == true.stop_above and near[0].grounded_mean == true.grounded_mean
     # with a mask head: its peak on the named object's cells is measured on the passes that name one
