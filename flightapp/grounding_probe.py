@@ -52,8 +52,8 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
     from flightapp.freqnav.checkpoint import load_checkpoint
     from flightapp.train import ShardDataset
 
-    ds = ShardDataset(data, negatives=1.0)
-    others = ShardDataset(data, referents=1.0) if ds.arrays["has_pairs"].any() else None
+    ds = ShardDataset(data, negatives=1.0, referents=1.0)
+    has_pairs = bool(ds.arrays["has_pairs"].any())
     model = load_checkpoint(checkpoint)
     visible = np.nonzero((ds.arrays["target_visible"] > 0.5) & (ds.arrays["target_distance"] <= max_distance_m))[0]
     rng = np.random.default_rng(seed)
@@ -61,7 +61,7 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
     true_parts, swapped_parts, other_parts = [], [], []
     for start in range(0, len(idx), batch_size):
         chunk = idx[start:start + batch_size]
-        swapped = ds.batch(chunk, rng)
+        swapped = ds.batch(chunk, rng, referents=False)
         keep = swapped["negative"]  # only samples whose world allows a swap, in both passes
         if not keep.any():
             continue
@@ -70,8 +70,8 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
                    for k, v in swapped.items() if k != "negative"}
         true_parts.append((int(keep.sum()), _rates(model, plain)))
         swapped_parts.append((int(keep.sum()), _rates(model, swapped)))
-        if others is not None:
-            other = others.batch(chunk[keep], rng)
+        if has_pairs:
+            other = ds.batch(chunk[keep], rng, negatives=False)
             named = other.pop("negative")
             if named.any():
                 other = {k: (v[named] if isinstance(v, np.ndarray) else [x for x, m in zip(v, named) if m])

@@ -102,9 +102,9 @@ class ShardDataset:
         return self._worlds[key]
 
     def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None,
-              referents: bool = True) -> dict[str, Any]:
-        """Decoded samples idx; with `rng`, some become absent-target negatives (``negatives`` > 0)
-        and, unless ``referents`` is False, referent samples (``self.referents`` > 0)."""
+              negatives: bool = True, referents: bool = True) -> dict[str, Any]:
+        """Decoded samples idx; with `rng`, some become absent-target negatives (``self.negatives`` > 0)
+        and referent samples (``self.referents`` > 0), each kind unless its argument is False."""
         import cv2
 
         def decode(buf: bytes) -> np.ndarray:
@@ -118,7 +118,7 @@ class ShardDataset:
         }
         for key in ("state", "history", "action", "stop", "heatmap", "target_visible", "target_mask", "has_mask"):
             out[key] = self.arrays[key][idx].copy()
-        if rng is not None and self.negatives > 0:
+        if rng is not None and negatives and self.negatives > 0:
             from sim.scenario import absent_target_instruction
 
             negative = np.zeros(len(idx), dtype=bool)

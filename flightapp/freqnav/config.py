@@ -102,8 +102,8 @@ class FreqNavConfig:
     grid_mask_weight: float = 0.0
     # Not in the preprint: each grounding query also gets its cell's grid-mask logit (times a learned,
     # zero-initialised vector), so "the named object is in this cell" reaches the query states, the
-    # stop head and the DiT directly instead of through the low-passed routed tokens (session 6 probe:
-    # the grid head binds words to objects ~5x more often than the query head)
+    # stop head and the DiT directly instead of through the low-passed routed tokens (session 6 probe,
+    # told to find another object in view: the grid head's peak was on it 4x as often, 26 against 6 %)
     grid_mask_to_queries: bool = False
     dropout: float = 0.0
 
