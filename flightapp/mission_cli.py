@@ -86,7 +86,7 @@ def main(argv: list[str]) -> int:
     log = _open_log(args.log_dir, spec.instruction)
     try:
         result, target, log_path = asyncio.run(_fly(args, spec, scenario, policy, log))
-        out = outcome_dict(spec, result, target, log_path)
+        out = outcome_dict(spec, result, target, log_path, world_known=scenario is not None)
         log.json("/mission/outcome", out)
     finally:
         log.close()
@@ -283,14 +283,21 @@ def _scenario_file(path: str | None) -> Path:
     return Path(path) if path else Path(DEFAULT_SCENARIO_PATH)
 
 
-def outcome_dict(spec: MissionSpec, result: MissionResult, target: Target | None, log_path: str) -> dict[str, Any]:
-    """The outcome as the CLI prints it with --json (and as the log records it)."""
+def outcome_dict(spec: MissionSpec, result: MissionResult, target: Target | None, log_path: str,
+                 world_known: bool = False) -> dict[str, Any]:
+    """The outcome as the CLI prints it with --json (and as the log records it).
+
+    With a known world (a simulated scenario) and nothing in it that the instruction names, no
+    landing is a success; on a real vehicle (target unknown) a landing the policy chose is."""
     dist = None
     if target is not None:
         p = result.final_position_ned
         dist = float(math.hypot(p[0] - target.north, p[1] - target.east))
     landed_on_target = result.landed and result.policy_stopped and dist is not None and dist <= SUCCESS_RADIUS_M
-    success = landed_on_target if target is not None else (result.landed and result.policy_stopped)
+    if target is not None:
+        success = landed_on_target
+    else:
+        success = not world_known and result.landed and result.policy_stopped
     return {
         "success": bool(success),
         "landed": bool(result.landed),

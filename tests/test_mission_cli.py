@@ -126,3 +126,23 @@ def test_missing_or_corrupt_checkpoint(tmp_path: Path) -> None:
     proc = flightapp("mission", "land on the red truck", "--lockstep", "--policy", "freqnav",
                      "--checkpoint", str(bad), "--log-dir", str(tmp_path))
     assert_one_line_error(proc)
+
+
+def test_a_policy_landing_where_the_known_world_has_no_such_target_is_no_success() -> None:
+    import numpy as np
+
+    from flightapp.mission_cli import Target, outcome_dict
+    from flightapp.runner import MissionResult
+    from mission.spec import MissionSpec
+    from mission.state_machine import MissionOutcome, Phase
+
+    landed = MissionResult(MissionOutcome(Phase.LANDED, True, "touchdown", True, True), True,
+                           np.array([84.7, 49.6, 0.0]), reason="touchdown", policy_stopped=True)
+    spec = MissionSpec("land on the red truck")
+    # the simulated absent-target world: it landed on something, and nothing there is a red truck
+    assert outcome_dict(spec, landed, None, "x.mcap", world_known=True)["success"] is False
+    # a real vehicle: the app cannot know, so the landing the policy chose counts
+    assert outcome_dict(spec, landed, None, "x.mcap", world_known=False)["success"] is True
+    near, far = Target(80.0, 50.0, "red truck"), Target(0.0, 0.0, "red truck")
+    assert outcome_dict(spec, landed, near, "x.mcap", world_known=True)["success"] is True
+    assert outcome_dict(spec, landed, far, "x.mcap", world_known=True)["success"] is False
