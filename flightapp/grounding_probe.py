@@ -66,16 +66,14 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
         if not keep.any():
             continue
         plain = ds.batch(chunk[keep])
-        swapped = {k: (v[keep] if isinstance(v, np.ndarray) else [x for x, m in zip(v, keep) if m])
-                   for k, v in swapped.items() if k != "negative"}
+        swapped = _select(swapped, keep)
         true_parts.append((int(keep.sum()), _rates(model, plain)))
         swapped_parts.append((int(keep.sum()), _rates(model, swapped)))
         if has_pairs:
             other = ds.batch(chunk[keep], rng, negatives=False)
             named = other.pop("negative")
             if named.any():
-                other = {k: (v[named] if isinstance(v, np.ndarray) else [x for x, m in zip(v, named) if m])
-                         for k, v in other.items()}
+                other = _select(other, named)
                 other_parts.append((int(named.sum()), _rates(model, other)))
     n = sum(k for k, _ in true_parts)
     if n == 0:
@@ -84,6 +82,12 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
     if other_parts:
         out["other in view"] = (_mean(other_parts), sum(k for k, _ in other_parts))
     return out
+
+
+def _select(batch: dict, keep: np.ndarray) -> dict:
+    """The samples of a decoded batch where keep is True (arrays and the instruction list alike)."""
+    return {k: (v[keep] if isinstance(v, np.ndarray) else [x for x, m in zip(v, keep) if m])
+            for k, v in batch.items() if k != "negative"}
 
 
 def _mean(parts: list[tuple[int, HeadRates]]) -> HeadRates:
