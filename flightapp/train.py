@@ -41,17 +41,24 @@ class ShardDataset:
     ``referents`` > 0 (shards with ``pair_cells``; flightapp/referents.py) rewrites that share of the
     rest to name another object in view: target-visible 1, its cells as the target mask, no heatmap,
     stop or flow label (the expert flew to the real target). Stage 1 only, as it labels perception.
-    Both kinds are flagged ``negative`` (no expert action for the instruction as rewritten).
+
+    ``stop_referents`` > 0 (stage 2, the stop head) renames that share of the stop samples (the
+    vehicle within the stop radius of the target) to another object of the world, one whose every
+    copy lies over the success radius away from the vehicle: stop 0, no flow label. Closed loop, the
+    failures were landings on a distractor that shares one attribute with the target; these samples
+    are that state turned round (over one object, told the name of another).
+    All three kinds are flagged ``negative`` (no expert action for the instruction as rewritten).
     """
 
     def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0, negatives: float = 0.0,
-                 referents: float = 0.0) -> None:
+                 referents: float = 0.0, stop_referents: float = 0.0) -> None:
         dirs = [Path(d) for d in (directories if isinstance(directories, list) else [directories])]
         shards = [(d, s) for d in dirs for s in sorted(d.glob("shard-*.npz"))]
         if not shards:
             raise UserError(f"no shard-*.npz in {', '.join(map(str, dirs))} (run flightapp collect first)")
         self.negatives = negatives
         self.referents = referents
+        self.stop_referents = stop_referents
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
@@ -102,9 +109,10 @@ class ShardDataset:
         return self._worlds[key]
 
     def batch(self, idx: np.ndarray, rng: np.random.Generator | None = None,
-              negatives: bool = True, referents: bool = True) -> dict[str, Any]:
-        """Decoded samples idx; with `rng`, some become absent-target negatives (``self.negatives`` > 0)
-        and referent samples (``self.referents`` > 0), each kind unless its argument is False."""
+              negatives: bool = True, referents: bool = True, stop_referents: bool = True) -> dict[str, Any]:
+        """Decoded samples idx; with `rng`, some become absent-target negatives (``self.negatives`` > 0),
+        referent samples (``self.referents`` > 0) and stop referents (``self.stop_referents`` > 0), each
+        kind unless its argument is False."""
         import cv2
 
         def decode(buf: bytes) -> np.ndarray:
@@ -136,6 +144,8 @@ class ShardDataset:
             out["negative"] = negative
         if rng is not None and referents and self.referents > 0:
             self._add_referents(idx, out, rng)
+        if rng is not None and stop_referents and self.stop_referents > 0:
+            self._add_stop_referents(idx, out, rng)
         return out
 
     def _add_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
@@ -163,6 +173,42 @@ class ShardDataset:
         out["heatmap"][referent] = 0.0
         out["has_mask"][referent] = 1.0
         out["negative"] = negative | referent
+
+    def _add_stop_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
+        from flightapp.referents import pair_mask
+        from mission.metrics import SUCCESS_RADIUS_M
+        from sim.scenario import parse_target, retarget_instruction
+
+        negative = out.get("negative", np.zeros(len(idx), dtype=bool))
+        renamed = np.zeros(len(idx), dtype=bool)
+        for j, i in enumerate(idx):
+            if negative[j] or out["stop"][j] < 0.5 or rng.uniform() >= self.stop_referents:
+                continue
+            if (world := self._world(int(i))) is None:
+                continue
+            own = parse_target(out["instruction"][j])
+            # The vehicle is within target_distance of the target, so at least this far from each object.
+            clear: dict[tuple[str, str], float] = {}
+            for o in world.objects:
+                gap = math.hypot(o.north - world.target_north, o.east - world.target_east) - \
+                    float(self.arrays["target_distance"][i])
+                clear[(o.colour, o.category)] = min(gap, clear.get((o.colour, o.category), math.inf))
+            names = [p for p, gap in clear.items() if p != own and gap > SUCCESS_RADIUS_M]
+            if not names:
+                continue
+            colour, category = names[int(rng.integers(len(names)))]
+            rewritten = retarget_instruction(out["instruction"][j], colour, category)
+            if rewritten is None:
+                continue
+            out["instruction"][j], renamed[j] = rewritten, True
+            if self.arrays["has_pairs"][i]:
+                out["target_mask"][j] = pair_mask(self.arrays["pair_cells"][i], colour, category)
+                out["target_visible"][j] = float(out["target_mask"][j].any())
+            else:  # where the named object is in view is not known: no perception label
+                out["target_mask"][j], out["has_mask"][j], out["target_visible"][j] = 0.0, 0.0, 0.0
+        out["stop"][renamed] = 0.0
+        out["heatmap"][renamed] = 0.0
+        out["negative"] = negative | renamed
 
 
 def _collected_split(directory: Path) -> str:
@@ -195,6 +241,7 @@ class TrainArgs:
     stop_radius_m: float = 0.0  # widen the stop label (ShardDataset)
     negatives: float = 0.0  # share of absent-target negatives per batch (ShardDataset)
     referents: float = 0.0  # share of the rest rewritten to name another object in view (stage 1)
+    stop_referents: float = 0.0  # share of the stop samples renamed to an object elsewhere: stop 0 (stage 2)
     grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
@@ -227,7 +274,7 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents)
+    data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents, args.stop_referents)
     out = args.out
     state_path = out / "train_state.json"
     new_names: set[str] = set()  # parameters --init's checkpoint lacks (they train at --new-lr)
@@ -289,7 +336,7 @@ def train(args: TrainArgs) -> Path:
             # Noise (Gumbel, flow time, eps) is a function of (seed, stage, step, rank) too: resumes are exact.
             torch.manual_seed(((args.seed * 7 + stage) * 1_000_003 + state["step"]) * 16 + rank)
             batch = data.batch(idx, np.random.default_rng([args.seed, stage, state["step"], rank]),
-                               referents=stage == 1)
+                               referents=stage == 1, stop_referents=stage == 2)
             # Under DDP the gradient all-reduce hooks into the wrapper's forward (= forward_train).
             losses = net(batch) if distributed else model.forward_train(batch)
             opt.zero_grad(set_to_none=True)
@@ -340,7 +387,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "init": str(args.init) if args.init else None, "stop_radius_m": args.stop_radius_m, "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
             "new_lr": args.new_lr, "negatives": args.negatives, "referents": args.referents,
-            "joint": args.joint,
+            "stop_referents": args.stop_referents, "joint": args.joint,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -387,6 +434,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--referents", type=float, default=0.0,
                    help="share of the rest rewritten to name another object in view, with its cells as the "
                         "target mask (stage 1; shards with pair_cells; see ShardDataset)")
+    p.add_argument("--stop-referents", type=float, default=0.0,
+                   help="share of the stop samples renamed to an object elsewhere in the world, stop 0 "
+                        "(stage 2; see ShardDataset)")
     p.add_argument("--film", action="store_true",
                    help="FiLM-condition the tiny vision encoder on the instruction (new, or added to --init)")
     p.add_argument("--target-mask", type=float, default=0.0,
@@ -422,6 +472,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--negatives must be in [0, 0.9]")
     if not 0 <= a.referents <= 0.9:
         raise UserError("--referents must be in [0, 0.9]")
+    if not 0 <= a.stop_referents <= 0.9:
+        raise UserError("--stop-referents must be in [0, 0.9]")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
         raise UserError("--referents labels the target mask: add --target-mask W (or --grid-mask W)")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
@@ -429,7 +481,7 @@ def main(argv: list[str]) -> int:
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
-                     grid_mask_queries=a.grid_mask_queries)
+                     grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

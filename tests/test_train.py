@@ -127,6 +127,39 @@ def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path
     assert stage2["instruction"] == plain["instruction"]
 
 
+def test_stop_referents_rename_stop_samples_to_an_object_out_of_reach(dataset: Path) -> None:
+    import math
+
+    from flightapp.collect import COLLECT_SEED_BASE
+    from mission.metrics import SUCCESS_RADIUS_M
+    from sim.scenario import parse_target, random_scenario
+
+    data = ShardDataset([dataset], stop_radius_m=17.0, stop_referents=0.9)
+    idx = np.arange(len(data))
+    plain = data.batch(idx)
+    assert plain["stop"].sum() >= 2  # the fixture's first episode ends within 17 m of its target
+    renamed_any = 0
+    for seed in range(4):
+        b = data.batch(idx, np.random.default_rng(seed), negatives=False)
+        ren = b["negative"]
+        assert not ren[plain["stop"] < 0.5].any()  # only the stop samples are renamed
+        renamed_any += int(ren.sum())
+        for j in np.nonzero(ren)[0]:
+            world = random_scenario(COLLECT_SEED_BASE["seen"] + int(data.arrays["episode"][j]), "seen").world()
+            named = parse_target(b["instruction"][j])
+            assert named != parse_target(plain["instruction"][j])
+            copies = [o for o in world.objects if (o.colour, o.category) == named]
+            reach = SUCCESS_RADIUS_M + float(data.arrays["target_distance"][j])
+            assert copies and all(math.hypot(o.north - world.target_north, o.east - world.target_east) > reach
+                                  for o in copies)
+        assert not b["stop"][ren].any() and not b["heatmap"][ren].any()
+        for key in ("stop", "action", "heatmap", "target_mask"):
+            assert np.array_equal(b[key][~ren], plain[key][~ren])
+    assert renamed_any >= 2
+    stage1 = data.batch(idx, np.random.default_rng(0), negatives=False, stop_referents=False)
+    assert stage1["instruction"] == plain["instruction"] and "negative" not in stage1
+
+
 def test_retarget_instruction_keeps_the_template_and_refuses_what_it_cannot_rewrite() -> None:
     from sim.scenario import retarget_instruction
 
