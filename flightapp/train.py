@@ -150,7 +150,7 @@ class ShardDataset:
 
     def _add_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
         from flightapp.referents import pair_mask, visible_pairs
-        from sim.scenario import parse_target, retarget_instruction
+        from sim.scenario import parse_target
 
         negative = out.get("negative", np.zeros(len(idx), dtype=bool))
         referent = np.zeros(len(idx), dtype=bool)
@@ -159,15 +159,11 @@ class ShardDataset:
                 continue
             cells = self.arrays["pair_cells"][i]
             own = parse_target(out["instruction"][j])
-            others = [p for p in visible_pairs(cells) if p != own]
-            if not others:
+            named = _rename(out["instruction"], j, [p for p in visible_pairs(cells) if p != own], rng)
+            if named is None:
                 continue
-            colour, category = others[int(rng.integers(len(others)))]
-            rewritten = retarget_instruction(out["instruction"][j], colour, category)
-            if rewritten is None:
-                continue
-            out["instruction"][j], referent[j] = rewritten, True
-            out["target_mask"][j] = pair_mask(cells, colour, category)
+            referent[j] = True
+            out["target_mask"][j] = pair_mask(cells, *named)
         out["stop"][referent] = 0.0  # not learnt from (stage 1), but no stale label either
         out["target_visible"][referent] = 1.0
         out["heatmap"][referent] = 0.0
@@ -177,7 +173,7 @@ class ShardDataset:
     def _add_stop_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
         from flightapp.referents import pair_mask
         from mission.metrics import SUCCESS_RADIUS_M
-        from sim.scenario import parse_target, retarget_instruction
+        from sim.scenario import parse_target
 
         negative = out.get("negative", np.zeros(len(idx), dtype=bool))
         renamed = np.zeros(len(idx), dtype=bool)
@@ -193,22 +189,35 @@ class ShardDataset:
                 gap = math.hypot(o.north - world.target_north, o.east - world.target_east) - \
                     float(self.arrays["target_distance"][i])
                 clear[(o.colour, o.category)] = min(gap, clear.get((o.colour, o.category), math.inf))
-            names = [p for p, gap in clear.items() if p != own and gap > SUCCESS_RADIUS_M]
-            if not names:
+            named = _rename(out["instruction"], j, [p for p, gap in clear.items() if p != own and gap > SUCCESS_RADIUS_M],
+                            rng)
+            if named is None:
                 continue
-            colour, category = names[int(rng.integers(len(names)))]
-            rewritten = retarget_instruction(out["instruction"][j], colour, category)
-            if rewritten is None:
-                continue
-            out["instruction"][j], renamed[j] = rewritten, True
+            renamed[j] = True
             if self.arrays["has_pairs"][i]:
-                out["target_mask"][j] = pair_mask(self.arrays["pair_cells"][i], colour, category)
+                out["target_mask"][j] = pair_mask(self.arrays["pair_cells"][i], *named)
                 out["target_visible"][j] = float(out["target_mask"][j].any())
             else:  # where the named object is in view is not known: no perception label
                 out["target_mask"][j], out["has_mask"][j], out["target_visible"][j] = 0.0, 0.0, 0.0
         out["stop"][renamed] = 0.0
         out["heatmap"][renamed] = 0.0
         out["negative"] = negative | renamed
+
+
+def _rename(instructions: list[str], j: int, names: list[tuple[str, str]],
+            rng: np.random.Generator) -> tuple[str, str] | None:
+    """Rewrite instruction j to name one of `names` (colour, category), picked by rng; that pair, or
+    None (no names, or an instruction whose words the rewrite cannot replace)."""
+    from sim.scenario import retarget_instruction
+
+    if not names:
+        return None
+    colour, category = names[int(rng.integers(len(names)))]
+    rewritten = retarget_instruction(instructions[j], colour, category)
+    if rewritten is None:
+        return None
+    instructions[j] = rewritten
+    return colour, category
 
 
 def _collected_split(directory: Path) -> str:
