@@ -183,14 +183,13 @@ class ShardDataset:
             if (world := self._world(int(i))) is None:
                 continue
             own = parse_target(out["instruction"][j])
-            # The vehicle is within target_distance of the target, so at least this far from each object.
-            clear: dict[tuple[str, str], float] = {}
-            for o in world.objects:
-                gap = math.hypot(o.north - world.target_north, o.east - world.target_east) - \
-                    float(self.arrays["target_distance"][i])
-                clear[(o.colour, o.category)] = min(gap, clear.get((o.colour, o.category), math.inf))
-            named = _rename(out["instruction"], j, [p for p, gap in clear.items() if p != own and gap > SUCCESS_RADIUS_M],
-                            rng)
+            # The vehicle is within target_distance of the target: a pair with a copy inside `reach` of
+            # the target may be within the success radius of the vehicle, so it is no name to refuse.
+            reach = SUCCESS_RADIUS_M + float(self.arrays["target_distance"][i])
+            pairs = [(o.colour, o.category) for o in world.objects]
+            near = {p for p, o in zip(pairs, world.objects)
+                    if math.hypot(o.north - world.target_north, o.east - world.target_east) <= reach}
+            named = _rename(out["instruction"], j, [p for p in dict.fromkeys(pairs) if p != own and p not in near], rng)
             if named is None:
                 continue
             renamed[j] = True
