@@ -41,6 +41,9 @@ class ShardDataset:
     ``referents`` > 0 (shards with ``pair_cells``; flightapp/referents.py) rewrites that share of the
     rest to name another object in view: target-visible 1, its cells as the target mask, no heatmap,
     stop or flow label (the expert flew to the real target). Stage 1 only, as it labels perception.
+    ``referent_contrast`` > 0 makes that share of them name an object of the instruction's own colour
+    and another category when one is in view: here categories differ only in size, and the closed-loop
+    failures were landings on such an object, so that is the contrast the mask must learn.
 
     ``stop_referents`` > 0 (stage 2, the stop head) renames that share of the stop samples (the
     vehicle within the stop radius of the target) to another object of the world, one whose every
@@ -51,7 +54,7 @@ class ShardDataset:
     """
 
     def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0, negatives: float = 0.0,
-                 referents: float = 0.0, stop_referents: float = 0.0) -> None:
+                 referents: float = 0.0, stop_referents: float = 0.0, referent_contrast: float = 0.0) -> None:
         dirs = [Path(d) for d in (directories if isinstance(directories, list) else [directories])]
         shards = [(d, s) for d in dirs for s in sorted(d.glob("shard-*.npz"))]
         if not shards:
@@ -59,6 +62,7 @@ class ShardDataset:
         self.negatives = negatives
         self.referents = referents
         self.stop_referents = stop_referents
+        self.referent_contrast = referent_contrast
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
@@ -159,7 +163,11 @@ class ShardDataset:
                 continue
             cells = self.arrays["pair_cells"][i]
             own = parse_target(out["instruction"][j])
-            named = _rename(out["instruction"], j, [p for p in visible_pairs(cells) if p != own], rng)
+            names = [p for p in visible_pairs(cells) if p != own]
+            same_colour = [p for p in names if p[0] == own[0]]
+            if same_colour and self.referent_contrast > 0 and rng.uniform() < self.referent_contrast:
+                names = same_colour
+            named = _rename(out["instruction"], j, names, rng)
             if named is None:
                 continue
             referent[j] = True
@@ -250,6 +258,7 @@ class TrainArgs:
     negatives: float = 0.0  # share of absent-target negatives per batch (ShardDataset)
     referents: float = 0.0  # share of the rest rewritten to name another object in view (stage 1)
     stop_referents: float = 0.0  # share of the stop samples renamed to an object elsewhere: stop 0 (stage 2)
+    referent_contrast: float = 0.0  # share of the referents naming a same-colour other-category object in view
     grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
@@ -282,7 +291,8 @@ def train(args: TrainArgs) -> Path:
         torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
-    data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents, args.stop_referents)
+    data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents, args.stop_referents,
+                        args.referent_contrast)
     out = args.out
     state_path = out / "train_state.json"
     new_names: set[str] = set()  # parameters --init's checkpoint lacks (they train at --new-lr)
@@ -395,7 +405,8 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "init": str(args.init) if args.init else None, "stop_radius_m": args.stop_radius_m, "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
             "new_lr": args.new_lr, "negatives": args.negatives, "referents": args.referents,
-            "stop_referents": args.stop_referents, "joint": args.joint,
+            "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
+            "joint": args.joint,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -442,6 +453,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--referents", type=float, default=0.0,
                    help="share of the rest rewritten to name another object in view, with its cells as the "
                         "target mask (stage 1; shards with pair_cells; see ShardDataset)")
+    p.add_argument("--referent-contrast", type=float, default=0.0,
+                   help="share of the referents that name an object of the instruction's colour and another "
+                        "category when one is in view (0..1; see ShardDataset)")
     p.add_argument("--stop-referents", type=float, default=0.0,
                    help="share of the stop samples renamed to an object elsewhere in the world, stop 0 "
                         "(stage 2; see ShardDataset)")
@@ -480,6 +494,10 @@ def main(argv: list[str]) -> int:
         raise UserError("--negatives must be in [0, 0.9]")
     if not 0 <= a.referents <= 0.9:
         raise UserError("--referents must be in [0, 0.9]")
+    if not 0 <= a.referent_contrast <= 1:
+        raise UserError("--referent-contrast must be in [0, 1]")
+    if a.referent_contrast > 0 and a.referents <= 0:
+        raise UserError("--referent-contrast weights the referents: add --referents F")
     if not 0 <= a.stop_referents <= 0.9:
         raise UserError("--stop-referents must be in [0, 0.9]")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
@@ -489,7 +507,8 @@ def main(argv: list[str]) -> int:
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
-                     grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents)
+                     grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
+                     referent_contrast=a.referent_contrast)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

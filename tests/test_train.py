@@ -127,6 +127,29 @@ def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path
     assert stage2["instruction"] == plain["instruction"]
 
 
+def test_referent_contrast_names_a_same_colour_object_of_another_category_when_one_is_in_view(
+        dataset: Path) -> None:
+    from flightapp.referents import visible_pairs
+    from sim.scenario import parse_target
+
+    def same_colour_share(contrast: float) -> tuple[float, int]:
+        data = ShardDataset([dataset], referents=0.9, referent_contrast=contrast)
+        idx = np.arange(len(data))
+        plain, b = data.batch(idx), data.batch(idx, np.random.default_rng(0))
+        same = could = 0
+        for j in np.nonzero(b["negative"])[0]:
+            own, named = parse_target(plain["instruction"][j]), parse_target(b["instruction"][j])
+            if any(p[0] == own[0] and p != own for p in visible_pairs(data.arrays["pair_cells"][j])):
+                could += 1
+                same += named[0] == own[0] and named[1] != own[1]
+        return same / max(could, 1), could
+
+    contrasted, could = same_colour_share(1.0)
+    assert could >= 3  # the fixture's views hold same-colour distractors
+    assert contrasted == 1.0
+    assert same_colour_share(0.0)[0] < 1.0  # without it, the name is drawn from every pair in view
+
+
 def test_stop_referents_rename_stop_samples_to_an_object_out_of_reach(dataset: Path) -> None:
     import math
 
