@@ -165,6 +165,7 @@ class ShardDataset:
             own = parse_target(out["instruction"][j])
             names = [p for p in visible_pairs(cells) if p != own]
             same_colour = [p for p in names if p[0] == own[0]]
+            # No draw at 0: the batches (and so earlier recipes) stay what they were before the option.
             if same_colour and self.referent_contrast > 0 and rng.uniform() < self.referent_contrast:
                 names = same_colour
             named = _rename(out["instruction"], j, names, rng)
