@@ -46,7 +46,7 @@ from flightapp.errors import UserError
 from flightapp.workers import share_cores
 
 FORMAT_VERSION = 1
-COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000}  # eval uses 10_000+
+COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000, "wide": 50_000}  # eval: 10_000+
 GROUNDING_HORIZON = 3
 ACQUIRE_PX = 12  # target pixels (front + down) at which the searching expert has seen the target
 SHARD_SIZE = 2000

@@ -25,7 +25,7 @@ DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav"
 # benchmark: every episode gets a rough target area (TravelUAV gives a direction prior at every step);
 # scenario: only the hints the scenario itself has (an area, a compass word in the instruction, or none).
 PRIOR_MODES = ("benchmark", "scenario")
-SPLIT_SEED_BASE = {"seen": 10_000, "unseen-object": 20_000, "unseen-map": 30_000}
+SPLIT_SEED_BASE = {"seen": 10_000, "unseen-object": 20_000, "unseen-map": 30_000, "wide": 40_000}
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from sim.world import CATEGORIES, COLOUR_NAMES, WorldObject
 PAIRS: tuple[tuple[str, str], ...] = tuple((c, k) for c in COLOUR_NAMES for k in CATEGORIES)
 if len(PAIRS) > 64:  # one uint64 bit per pair
     raise RuntimeError(f"{len(PAIRS)} colour-category pairs do not fit a uint64 cell")
+_PAIR_SET = frozenset(PAIRS)
 
 
 def pair_bit(colour: str, category: str) -> int:
@@ -28,10 +29,12 @@ def pair_bit(colour: str, category: str) -> int:
 def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObject, ...],
                     cols: int = 8) -> np.ndarray:
     """(16, 8) uint64 from the two label images (0 = none, i + 1 = objects[i]; larger labels are
-    clutter and ignored): each cell ORs the bits of the objects with a visible pixel in it."""
+    clutter and ignored): each cell ORs the bits of the objects with a visible pixel in it. Objects of
+    the "wide" training words (sim/world.py) have no bit: referents name benchmark pairs only."""
     bits = np.zeros(len(objects) + 1, np.uint64)
     for i, o in enumerate(objects):
-        bits[i + 1] = np.uint64(1) << np.uint64(pair_bit(o.colour, o.category))
+        if (o.colour, o.category) in _PAIR_SET:
+            bits[i + 1] = np.uint64(1) << np.uint64(pair_bit(o.colour, o.category))
     out = []
     for lab in (front, down):
         h, w = lab.shape

@@ -22,11 +22,15 @@ import tomli_w
 
 from sim.faults import Fault, FaultError, parse_faults
 from sim.world import (
+    ALL_CATEGORY_SIZES,
+    ALL_COLOURS,
     CATEGORIES,
     COLOUR_NAMES,
     GROUND_STYLES,
     TARGET_MAX_DISTANCE_M,
     TARGET_MIN_DISTANCE_M,
+    WIDE_CATEGORY_SIZES,
+    WIDE_COLOURS,
     World,
     generate_world,
 )
@@ -51,6 +55,12 @@ SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
         "styles": ("desert", "forest"),
         "categories": ("truck", "car", "van", "bus", "tent", "container"),
         "colours": ("red", "blue", "white", "yellow", "green", "black"),
+    },
+    # Training only: the seen words and many more (sim/world.py WIDE_*), still none held out.
+    "wide": {
+        "styles": ("urban", "snowy", "meadow"),
+        "categories": ("truck", "car", "van", "bus", "tent", "container", *WIDE_CATEGORY_SIZES),
+        "colours": ("red", "blue", "white", "yellow", "green", "black", *WIDE_COLOURS),
     },
 }
 HELD_OUT_CATEGORIES = ("boat", "bicycle")
@@ -226,12 +236,12 @@ def _validate(s: Scenario) -> None:
         f"unknown ground_style {s.ground_style!r}; expected one of {', '.join(GROUND_STYLES)}",
     )
     need(
-        s.target_category in CATEGORIES,
-        f"unknown target_category {s.target_category!r}; expected one of {', '.join(CATEGORIES)}",
+        s.target_category in ALL_CATEGORY_SIZES,
+        f"unknown target_category {s.target_category!r}; expected one of {', '.join(ALL_CATEGORY_SIZES)}",
     )
     need(
-        s.target_colour in COLOUR_NAMES,
-        f"unknown target_colour {s.target_colour!r}; expected one of {', '.join(COLOUR_NAMES)}",
+        s.target_colour in ALL_COLOURS,
+        f"unknown target_colour {s.target_colour!r}; expected one of {', '.join(ALL_COLOURS)}",
     )
     need(isinstance(s.start, StartPose), "start must be a table")
     for name in ("target_distance_m", "target_bearing_deg", "target_north_m", "target_east_m"):
@@ -265,8 +275,8 @@ def _validate(s: Scenario) -> None:
         need(
             isinstance(pair, (tuple, list))
             and len(pair) == 2
-            and pair[0] in CATEGORIES
-            and pair[1] in COLOUR_NAMES,
+            and pair[0] in ALL_CATEGORY_SIZES
+            and pair[1] in ALL_COLOURS,
             f"extra_distractors entry {pair!r} must be [category, colour] with known names",
         )
         is_target = tuple(pair) == (s.target_category, s.target_colour)

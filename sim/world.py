@@ -8,7 +8,7 @@ A world is a pure function of its arguments: the same seed gives the same world.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +40,53 @@ COLOURS: dict[str, tuple[int, int, int]] = {
     "silver": (170, 175, 182),
 }
 COLOUR_NAMES: tuple[str, ...] = tuple(COLOURS)
+
+# The "wide" training split's extra words (sim/scenario.py). Eight colour and eight category words
+# are eight look-ups to a from-scratch grounding; many words let it learn a mapping from the text
+# encoder's embedding to appearance, the kind that can carry over to a word it never saw. They keep
+# the held-out words (orange, silver, boat, bicycle) honest: no word names, contains or is a synonym
+# of one (no two-wheelers, no watercraft, no metallics), no colour is within 60 RGB of a held-out
+# colour and no footprint within 15 % of a held-out one in both length and width (tests/test_world.py).
+WIDE_COLOURS: dict[str, tuple[int, int, int]] = {
+    "purple": (120, 40, 150),
+    "pink": (245, 120, 180),
+    "magenta": (200, 30, 150),
+    "brown": (115, 70, 35),
+    "beige": (220, 200, 160),
+    "maroon": (110, 20, 30),
+    "navy": (20, 30, 90),
+    "teal": (20, 130, 130),
+    "cyan": (40, 200, 220),
+    "lime": (160, 220, 40),
+    "olive": (120, 130, 20),
+    "grey": (120, 120, 125),
+    "khaki": (190, 180, 120),
+    "indigo": (70, 40, 140),
+    "violet": (170, 90, 220),
+    "crimson": (165, 15, 60),
+}
+WIDE_CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
+    "tractor": (4.0, 2.3, 2.9),
+    "pickup": (5.6, 2.0, 1.9),
+    "forklift": (2.9, 1.2, 2.2),
+    "crate": (1.4, 1.2, 1.2),
+    "shed": (3.2, 2.6, 2.5),
+    "excavator": (9.5, 3.2, 3.2),
+    "tank": (7.6, 3.6, 2.4),
+    "limousine": (6.8, 1.9, 1.5),
+    "kiosk": (2.4, 2.0, 2.6),
+    "pallet": (1.2, 1.0, 0.4),
+    "cart": (2.2, 1.2, 1.0),
+    "trailer": (10.0, 2.5, 3.5),
+    "sofa": (2.1, 0.9, 0.8),
+    "barrel": (0.9, 0.9, 1.2),
+    "generator": (2.5, 1.1, 1.4),
+    "jeep": (4.2, 1.9, 1.9),
+    "bulldozer": (6.0, 3.8, 3.4),
+}
+# What a world can hold and the camera render; the benchmark splits use only the tables above.
+ALL_COLOURS: dict[str, tuple[int, int, int]] = COLOURS | WIDE_COLOURS
+ALL_CATEGORY_SIZES: dict[str, tuple[float, float, float]] = CATEGORY_SIZES | WIDE_CATEGORY_SIZES
 
 TARGET_MIN_DISTANCE_M = 50.0
 TARGET_MAX_DISTANCE_M = 400.0
@@ -83,7 +130,7 @@ class WorldObject:
 
     @property
     def rgb(self) -> tuple[int, int, int]:
-        return COLOURS[self.colour]
+        return ALL_COLOURS[self.colour]
 
     @property
     def description(self) -> str:
@@ -224,7 +271,7 @@ def _sample_annulus(
 def _make_object(
     rng: np.random.Generator, category: str, colour: str, north: float, east: float, is_target: bool
 ) -> WorldObject:
-    length, width, height = CATEGORY_SIZES[category]
+    length, width, height = ALL_CATEGORY_SIZES[category]
     s = float(rng.uniform(0.95, 1.05))  # small per-instance size variation
     return WorldObject(
         category=category,
@@ -239,7 +286,7 @@ def _make_object(
     )
 
 
-def _check_attribute(name: str, value: str, allowed: Sequence[str]) -> None:
+def _check_attribute(name: str, value: str, allowed: Collection[str]) -> None:
     if value not in allowed:
         raise ValueError(f"unknown {name} {value!r}; expected one of {', '.join(allowed)}")
 
@@ -273,11 +320,11 @@ def generate_world(
     Raises ValueError for unknown attributes or a target distance outside [50, 400] m.
     """
     _check_attribute("ground style", ground_style, GROUND_STYLES)
-    _check_attribute("category", target_category, CATEGORIES)
-    _check_attribute("colour", target_colour, COLOUR_NAMES)
+    _check_attribute("category", target_category, ALL_CATEGORY_SIZES)
+    _check_attribute("colour", target_colour, ALL_COLOURS)
     for cat, col in extra_distractors:
-        _check_attribute("category", cat, CATEGORIES)
-        _check_attribute("colour", col, COLOUR_NAMES)
+        _check_attribute("category", cat, ALL_CATEGORY_SIZES)
+        _check_attribute("colour", col, ALL_COLOURS)
         if (cat, col) == (target_category, target_colour):
             raise ValueError(f"extra distractor {col} {cat} is the target itself")
     if n_colour_distractors < 0 or n_category_distractors < 0:
@@ -314,9 +361,9 @@ def generate_world(
     placer.add(tn, te, _radius(target.length, target.width), TARGET_CLEAR_M)
 
     for cat in distractor_categories:
-        _check_attribute("category", cat, CATEGORIES)
+        _check_attribute("category", cat, ALL_CATEGORY_SIZES)
     for col in distractor_colours:
-        _check_attribute("colour", col, COLOUR_NAMES)
+        _check_attribute("colour", col, ALL_COLOURS)
     other_cats = [c for c in distractor_categories if c != target_category]
     other_cols = [c for c in distractor_colours if c != target_colour]
     wanted: list[tuple[str, str]] = []
@@ -329,7 +376,7 @@ def generate_world(
     wanted += [(c, k) for c, k in extra_distractors]
 
     for i, (cat, col) in enumerate(wanted):
-        length, width, _ = CATEGORY_SIZES[cat]
+        length, width, _ = ALL_CATEGORY_SIZES[cat]
         r = _radius(length, width) * 1.05
         for _ in range(200):
             # Every other distractor is near the target, where it really confuses the search.

@@ -85,8 +85,8 @@ def _base_dict():
 @pytest.mark.parametrize(
     "mutate, needle",
     [
-        (lambda d: d.update(target_colour="purple"), "unknown target_colour 'purple'"),
-        (lambda d: d.update(target_category="tank"), "unknown target_category 'tank'"),
+        (lambda d: d.update(target_colour="plaid"), "unknown target_colour 'plaid'"),
+        (lambda d: d.update(target_category="spaceship"), "unknown target_category 'spaceship'"),
         (lambda d: d.update(ground_style="lunar"), "unknown ground_style 'lunar'"),
         (lambda d: d.pop("seed"), "missing required field 'seed'"),
         (lambda d: d.update(seed="seven"), "seed must be an integer"),
@@ -140,8 +140,21 @@ def test_random_scenarios_respect_splits(split):
             assert s.seed >= 1_000_000
         else:
             assert s.seed < 1_000_000
-        assert parse_target(s.instruction) == (s.target_colour, s.target_category), s.instruction
+        if split == "wide":
+            assert s.target_colour in SPLITS["wide"]["colours"] and s.target_category in SPLITS["wide"]["categories"]
+        else:
+            assert parse_target(s.instruction) == (s.target_colour, s.target_category), s.instruction
     assert len(styles) >= 2 and len(seeds) == 40
+
+
+def test_wide_training_worlds_use_many_words_and_none_held_out():
+    colours, categories = set(), set()
+    for i in range(30):
+        w = random_scenario(i, "wide").world()
+        colours |= {o.colour for o in w.objects}
+        categories |= {o.category for o in w.objects}
+    assert not colours & set(HELD_OUT_COLOURS) and not categories & set(HELD_OUT_CATEGORIES)
+    assert len(colours) > 12 and len(categories) > 12
 
 
 def test_seen_worlds_show_no_held_out_attributes():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sim.world import (
+    ALL_COLOURS,
     CATEGORIES,
     CATEGORY_SIZES,
     COLOUR_NAMES,
@@ -13,6 +14,8 @@ from sim.world import (
     GROUND_STYLES,
     TARGET_MAX_DISTANCE_M,
     TARGET_MIN_DISTANCE_M,
+    WIDE_CATEGORY_SIZES,
+    WIDE_COLOURS,
     generate_world,
 )
 
@@ -100,9 +103,9 @@ def test_absent_target_world():
 
 def test_unknown_attributes_raise():
     with pytest.raises(ValueError, match="category"):
-        generate_world(0, "urban", "tank", "red")
+        generate_world(0, "urban", "spaceship", "red")
     with pytest.raises(ValueError, match="colour"):
-        generate_world(0, "urban", "truck", "purple")
+        generate_world(0, "urban", "truck", "plaid")
     with pytest.raises(ValueError, match="ground style"):
         generate_world(0, "lunar", "truck", "red")
 
@@ -115,3 +118,28 @@ def test_vocabulary_sizes():
     # Colours must be distinguishable from each other (min pairwise RGB distance).
     d = np.linalg.norm(rgb[:, None, :] - rgb[None, :, :], axis=-1)
     assert d[~np.eye(len(rgb), dtype=bool)].min() > 40
+
+
+def test_wide_training_words_keep_the_held_out_words_honest():
+    from sim.scenario import _SYNONYMS, HELD_OUT_CATEGORIES, HELD_OUT_COLOURS
+
+    held = (*HELD_OUT_COLOURS, *HELD_OUT_CATEGORIES, *(k for k, v in _SYNONYMS.items() if v in HELD_OUT_CATEGORIES))
+    for word in (*WIDE_COLOURS, *WIDE_CATEGORY_SIZES):
+        assert not any(h in word for h in held), word
+        assert word not in COLOUR_NAMES and word not in CATEGORIES and word not in _SYNONYMS, word
+    for name, rgb in WIDE_COLOURS.items():
+        for h in HELD_OUT_COLOURS:
+            assert np.linalg.norm(np.subtract(rgb, COLOURS[h])) >= 60, (name, h)
+    rgb = np.array(list(ALL_COLOURS.values()))
+    d = np.linalg.norm(rgb[:, None, :] - rgb[None, :, :], axis=-1)
+    assert d[~np.eye(len(rgb), dtype=bool)].min() > 40  # every colour tells apart from every other
+    for name, (length, width, _) in WIDE_CATEGORY_SIZES.items():
+        for h in HELD_OUT_CATEGORIES:
+            hl, hw, _ = CATEGORY_SIZES[h]
+            assert abs(length / hl - 1) > 0.15 or abs(width / hw - 1) > 0.15, (name, h)
+
+
+def test_a_world_renders_wide_training_words():
+    w = generate_world(3, "meadow", "tractor", "purple")
+    assert w.target.description == "purple tractor" and w.target.rgb == WIDE_COLOURS["purple"]
+    assert w.target.length / w.target.width == pytest.approx(4.0 / 2.3)
