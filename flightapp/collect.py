@@ -305,7 +305,8 @@ def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="flightapp collect", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="data/seen", help="dataset directory (shards are appended)")
-    p.add_argument("--split", default="seen", choices=list(COLLECT_SEED_BASE))
+    p.add_argument("--split", default="seen", choices=list(COLLECT_SEED_BASE),
+                   help="wide: the seen words and many more (training only; none held out)")
     p.add_argument("--episodes", type=int, default=400)
     p.add_argument("--start-index", type=int, default=0, help="first episode index (to extend a dataset)")
     p.add_argument("--workers", type=int, default=2)

@@ -180,7 +180,8 @@ def main(argv: list[str]) -> int:
     from sim.scenario import SPLITS
 
     p = argparse.ArgumentParser(prog="flightapp eval", description=__doc__)
-    p.add_argument("--split", default="seen", choices=list(SPLITS))
+    p.add_argument("--split", default="seen", choices=list(SPLITS),
+                   help="wide: the training-only vocabulary (sim/scenario.py), to check what was learnt")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--policy", action="append", help=f"repeatable; default: {' '.join(DEFAULT_POLICIES)}")
     p.add_argument("--workers", type=int, default=2)

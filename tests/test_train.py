@@ -103,6 +103,9 @@ def test_pair_cells_mark_every_object_in_view_and_agree_with_the_target_mask(dat
     assert pair_mask(grid, "red", "truck").sum() == 1 and pair_mask(grid, "red", "truck")[0, 0] == 1
     blue = pair_mask(grid, "blue", "car")
     assert blue.sum() == 2 and blue[1, 7] == 1 and blue[8 + 7, 0] == 1
+    # A "wide" training word has no bit: it is in view but never a referent, and its cells stay clear.
+    wide = (*objs[:1], WorldObject("tractor", "purple", 0, 0, 0, 1, 1, 1))
+    assert visible_pairs(pair_cells_grid(front, down, wide)) == [("red", "truck")]
 
 
 def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path) -> None:
