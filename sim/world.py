@@ -41,8 +41,8 @@ COLOURS: dict[str, tuple[int, int, int]] = {
 }
 COLOUR_NAMES: tuple[str, ...] = tuple(COLOURS)
 
-# The "wide" training split's extra words (sim/scenario.py). Eight colour and eight category words
-# are eight look-ups to a from-scratch grounding; many words let it learn a mapping from the text
+# The "wide" training split's extra words (sim/scenario.py). The seen split's six colour and six
+# category words are six look-ups each to a from-scratch grounding; many words let it learn a mapping from the text
 # encoder's embedding to appearance, the kind that can carry over to a word it never saw. They keep
 # the held-out words (orange, silver, boat, bicycle) honest: no word names, contains or is a synonym
 # of one (no two-wheelers, no watercraft, no metallics), no colour is within 60 RGB of a held-out
