@@ -40,11 +40,13 @@ DEFAULT_SCENARIO_PATH = SCENARIO_DIR / "red_truck.json"
 
 PX4_HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL default home (lat, lon, alt AMSL)
 
+_SEEN_CATEGORIES = ("truck", "car", "van", "bus", "tent", "container")
+_SEEN_COLOURS = ("red", "blue", "white", "yellow", "green", "black")
 SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
     "seen": {
         "styles": ("urban", "snowy", "meadow"),
-        "categories": ("truck", "car", "van", "bus", "tent", "container"),
-        "colours": ("red", "blue", "white", "yellow", "green", "black"),
+        "categories": _SEEN_CATEGORIES,
+        "colours": _SEEN_COLOURS,
     },
     "unseen-object": {
         "styles": ("urban", "snowy", "meadow"),
@@ -53,14 +55,14 @@ SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
     },
     "unseen-map": {
         "styles": ("desert", "forest"),
-        "categories": ("truck", "car", "van", "bus", "tent", "container"),
-        "colours": ("red", "blue", "white", "yellow", "green", "black"),
+        "categories": _SEEN_CATEGORIES,
+        "colours": _SEEN_COLOURS,
     },
     # Training only: the seen words and many more (sim/world.py WIDE_*), still none held out.
     "wide": {
         "styles": ("urban", "snowy", "meadow"),
-        "categories": ("truck", "car", "van", "bus", "tent", "container", *WIDE_CATEGORY_SIZES),
-        "colours": ("red", "blue", "white", "yellow", "green", "black", *WIDE_COLOURS),
+        "categories": (*_SEEN_CATEGORIES, *WIDE_CATEGORY_SIZES),
+        "colours": (*_SEEN_COLOURS, *WIDE_COLOURS),
     },
 }
 HELD_OUT_CATEGORIES = ("boat", "bicycle")
