@@ -18,12 +18,15 @@ from sim.world import CATEGORIES, COLOUR_NAMES, WorldObject
 PAIRS: tuple[tuple[str, str], ...] = tuple((c, k) for c in COLOUR_NAMES for k in CATEGORIES)
 if len(PAIRS) > 64:  # one uint64 bit per pair
     raise RuntimeError(f"{len(PAIRS)} colour-category pairs do not fit a uint64 cell")
-_PAIR_SET = frozenset(PAIRS)
+_PAIR_BIT = {pair: bit for bit, pair in enumerate(PAIRS)}
 
 
 def pair_bit(colour: str, category: str) -> int:
     """The bit of a colour-category pair in a cell (ValueError for words outside the vocabulary)."""
-    return PAIRS.index((colour, category))
+    try:
+        return _PAIR_BIT[(colour, category)]
+    except KeyError:
+        raise ValueError(f"{colour} {category} is not a colour-category pair of the vocabulary") from None
 
 
 def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObject, ...],
@@ -33,8 +36,9 @@ def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObj
     the "wide" training words (sim/world.py) have no bit: referents name benchmark pairs only."""
     bits = np.zeros(len(objects) + 1, np.uint64)
     for i, o in enumerate(objects):
-        if (o.colour, o.category) in _PAIR_SET:
-            bits[i + 1] = np.uint64(1) << np.uint64(pair_bit(o.colour, o.category))
+        bit = _PAIR_BIT.get((o.colour, o.category))
+        if bit is not None:
+            bits[i + 1] = np.uint64(1) << np.uint64(bit)
     out = []
     for lab in (front, down):
         h, w = lab.shape
