@@ -266,6 +266,7 @@ class TrainArgs:
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
     new_lr: float | None = None  # lr of the modules --init's checkpoint lacks (zero-initialised ones learn slowly)
     grid_mask: float = 0.0  # > 0: add the grid target-mask head with this loss weight (model.py)
+    route_info: float = 0.0  # > 0: the routing information loss with this weight (stage 1; config)
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
 
 
@@ -314,6 +315,8 @@ def train(args: TrainArgs) -> Path:
             changes["grid_mask_to_queries"] = True
         if args.grounded_source:
             changes["grounded_source"] = args.grounded_source
+        if args.route_info > 0:
+            changes["route_info_weight"] = args.route_info
         if args.init is not None:
             from safetensors import safe_open
 
@@ -324,6 +327,8 @@ def train(args: TrainArgs) -> Path:
             raise UserError(f"unknown preset {args.preset!r} (choose from {', '.join(PRESETS)})")
         else:
             model = FreqNavModel(PRESETS[args.preset](routed=args.routed, **changes))
+        if args.route_info > 0 and not model.config.routed:
+            raise UserError("--route-info shapes the router's choice: the unrouted model has none")
         # Stop labels are rare (one per episode, more with --stop-radius): weight them up by the
         # imbalance so the head learns them; predict() subtracts log(weight) again.
         pos = float(data.arrays["stop"].mean())
@@ -470,6 +475,9 @@ def main(argv: list[str]) -> int:
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--grid-mask-queries", action="store_true",
                    help="each grounding query also gets its cell's grid-mask logit (needs a grid mask head)")
+    p.add_argument("--route-info", type=float, default=0.0,
+                   help="stage 1: add log K - I(instruction; bank) with this weight, so the router's bank "
+                        "choice depends on the target (not in the preprint; routed only)")
     p.add_argument("--new-lr", type=float, help="learning rate of modules --init lacks (default: --lr)")
     p.add_argument("--joint", action="store_true",
                    help="stage 1 trains the whole model on all losses (not the preprint's split; stage 2 follows)")
@@ -501,6 +509,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--referent-contrast weights the referents: add --referents F")
     if not 0 <= a.stop_referents <= 0.9:
         raise UserError("--stop-referents must be in [0, 0.9]")
+    if not 0 <= a.route_info <= 10:
+        raise UserError("--route-info must be in [0, 10]")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
         raise UserError("--referents labels the target mask: add --target-mask W (or --grid-mask W)")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
@@ -509,7 +519,7 @@ def main(argv: list[str]) -> int:
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
-                     referent_contrast=a.referent_contrast)
+                     referent_contrast=a.referent_contrast, route_info=a.route_info)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -17,6 +17,7 @@ from flightapp.freqnav.router import (
     dct2,
     dct_matrix,
     idct2,
+    routing_information_loss,
     straight_through_gumbel,
 )
 
@@ -117,6 +118,31 @@ def test_inference_is_deterministic_argmax() -> None:
     a, b = r(front, down, e), r(front, down, e)
     assert torch.equal(a.tokens, b.tokens) and torch.equal(a.bank, b.bank)
     assert torch.equal(a.bank, r.route(e).argmax(-1))
+
+
+def test_routing_information_loss_is_zero_only_for_confident_spread_routing() -> None:
+    spread = 50.0 * torch.eye(6)  # six samples, each sure of its own bank
+    collapsed = 50.0 * torch.eye(6)[[2] * 6]  # all sure of the same bank
+    unsure = torch.zeros(6, 6)  # every sample uniform: the batch spreads, no sample chooses
+    assert float(routing_information_loss(spread)) == pytest.approx(0.0, abs=1e-6)
+    assert float(routing_information_loss(collapsed)) == pytest.approx(np.log(6), abs=1e-6)
+    assert float(routing_information_loss(unsure)) == pytest.approx(np.log(6), abs=1e-6)
+
+
+def test_routing_information_loss_unties_a_collapsed_router() -> None:
+    torch.manual_seed(0)
+    r = _router()
+    with torch.no_grad():  # start where the shipped routers sat: one bank favoured for every text
+        r.route.bias.copy_(torch.tensor([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]))
+    e = torch.randn(24, TEXT)  # 24 distinct target embeddings
+    assert set(r.route(e).argmax(-1).tolist()) == {2}
+    opt = torch.optim.Adam(r.route.parameters(), lr=0.05)
+    for _ in range(300):
+        opt.zero_grad()
+        routing_information_loss(r.route(e)).backward()
+        opt.step()
+    assert float(routing_information_loss(r.route(e))) < 0.2
+    assert len(set(r.route(e).argmax(-1).tolist())) == 6  # every bank in use, chosen by the text
 
 
 def test_config_json_round_trip() -> None:

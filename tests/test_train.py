@@ -300,6 +300,20 @@ def test_joint_stage_one_trains_the_action_head_with_perception(dataset: Path, t
         assert not np.array_equal(before["backbone.text_proj.weight"], after["backbone.text_proj.weight"])
 
 
+def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path, tmp_path: Path) -> None:
+    from flightapp.errors import UserError
+    from flightapp.train import main
+
+    out = tmp_path / "info"
+    train(TrainArgs(dataset, out, stage1_steps=2, stage2_steps=1, batch_size=4, threads=1, route_info=0.5))
+    assert load_checkpoint(out).config.route_info_weight == 0.5
+    history = json.loads((out / "train_state.json").read_text())["history"]
+    assert all(0 < h["route_info"] <= np.log(6) + 1e-4 for h in history if h["stage"] == 1)
+    with pytest.raises(UserError, match="unrouted model has none"):
+        main(["--data", str(dataset), "--out", str(tmp_path / "u"), "--unrouted", "--route-info", "0.5",
+              "--stage1-steps", "1", "--stage2-steps", "0"])
+
+
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
                     resume=resume, threads=1, stop_after=stop_after))

@@ -105,6 +105,9 @@ class FreqNavConfig:
     # stop head and the DiT directly instead of through the low-passed routed tokens (session 6 probe,
     # told to find another object in view: the grid head's peak was on it 4x as often, 26 against 6 %)
     grid_mask_to_queries: bool = False
+    # Not in the preprint: > 0 adds this weight times router.routing_information_loss to the
+    # perception losses (stage 1), so the bank choice depends on the target text (see there)
+    route_info_weight: float = 0.0
     dropout: float = 0.0
 
     def __post_init__(self) -> None:

@@ -38,7 +38,7 @@ from flightapp.freqnav.grounding import (
     target_mask_loss,
 )
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
-from flightapp.freqnav.router import FrequencyTokenRouter
+from flightapp.freqnav.router import FrequencyTokenRouter, routing_information_loss
 
 
 @dataclass
@@ -50,6 +50,7 @@ class Perception:
     grounded_logit: Tensor  # (B,)
     mask_logits: Tensor | None  # (B, 16, 8) with the target-mask head
     grid_mask_logits: Tensor | None = None  # (B, 16, 8) with the grid target-mask head (training only)
+    route_logits: Tensor | None = None  # (B, 6) the router's noise-free logits; None unrouted
 
     def grounded_prob(self, source: str) -> Tensor:
         """(B,) the SEARCH->REACH signal: the grounded head's, or the mask head's peak, probability."""
@@ -131,7 +132,7 @@ class FreqNavModel(nn.Module):
                 queries = queries + grid_mask.flatten(1)[..., None].to(queries.dtype) * self.grid_mask_query
         q = self.backbone.forward_sequence(routed.tokens, text, queries).float()
         return Perception(q, routed.bank, routed.probs, self.grounding.heatmap_logits(q),
-                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q), grid_mask)
+                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q), grid_mask, routed.logits)
 
     def _actions_normalised(self, batch: Mapping[str, Any]) -> Tensor:
         a = batch["action"]
@@ -156,11 +157,13 @@ class FreqNavModel(nn.Module):
                 gr = F.binary_cross_entropy_with_logits(per.grounded_logit, batch["target_visible"].float())
             else:
                 gr = zero
-            mk = gm = zero
+            mk = gm = ri = zero
             if per.mask_logits is not None and "target_mask" in batch:
                 mk = target_mask_loss(per.mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
             if per.grid_mask_logits is not None and "target_mask" in batch:
                 gm = target_mask_loss(per.grid_mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
+            if per.route_logits is not None and cfg.route_info_weight > 0:
+                ri = routing_information_loss(per.route_logits, cfg.gumbel_tau)
         with torch.no_grad() if self.stage == 1 else contextlib.nullcontext():
             # the context projection belongs to the action head, so it trains in stages 0 and 2
             ctx = self.action_head.context(per.q_states, batch["state"], batch["history"])
@@ -171,7 +174,7 @@ class FreqNavModel(nn.Module):
             stop = F.binary_cross_entropy_with_logits(self.action_head.stop_logit(ctx), batch["stop"].float(),
                                                       pos_weight=pos_w)
         perception = (cfg.heatmap_weight * hm + cfg.grounded_weight * gr + cfg.target_mask_weight * mk
-                      + cfg.grid_mask_weight * gm)
+                      + cfg.grid_mask_weight * gm + cfg.route_info_weight * ri)
         control = cfg.flow_weight * flow + cfg.stop_weight * stop
         total = {0: perception + control, 1: perception, 2: control}[self.stage]
         out = {"flow": flow, "stop": stop, "heatmap": hm, "grounded": gr, "total": total}
@@ -179,6 +182,8 @@ class FreqNavModel(nn.Module):
             out["target_mask"] = mk
         if per.grid_mask_logits is not None:
             out["grid_mask"] = gm
+        if per.route_logits is not None and cfg.route_info_weight > 0:
+            out["route_info"] = ri
         if per.route_probs is not None:
             out["bank_entropy"] = -(per.route_probs * per.route_probs.clamp_min(1e-9).log()).sum(-1).mean().detach()
         return out

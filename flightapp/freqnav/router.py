@@ -70,6 +70,22 @@ def straight_through_gumbel(logits: Tensor, tau: float, noise: bool) -> tuple[Te
     return hard - soft.detach() + soft, soft
 
 
+def routing_information_loss(logits: Tensor, tau: float = 1.0) -> Tensor:
+    """``log K - I(instruction; bank)`` over a batch of routing logits (B, K); 0 is its minimum.
+
+    I = H(mean p) - mean H(p), p = softmax(logits / tau): high when every sample is routed
+    confidently and the batch spreads over the banks. Not in the preprint: without it the router
+    collapsed here (one bank for every instruction at argmax, near-uniform soft choices while
+    training, so what stage 2 learnt on and what inference routes to differ).
+    """
+    logp = F.log_softmax(logits.float() / tau, dim=-1)
+    p = logp.exp()
+    mean_p = p.mean(0)
+    h_mean = -(mean_p * mean_p.clamp_min(1e-9).log()).sum()
+    mean_h = -(p * logp).sum(-1).mean()
+    return math.log(logits.shape[-1]) - h_mean + mean_h
+
+
 @dataclass
 class RouterOutput:
     tokens: Tensor  # (B, N, H): [T_core_front, T_core_down, B_chosen] (routed) or 128 raw tokens
