@@ -267,6 +267,7 @@ class TrainArgs:
     new_lr: float | None = None  # lr of the modules --init's checkpoint lacks (zero-initialised ones learn slowly)
     grid_mask: float = 0.0  # > 0: add the grid target-mask head with this loss weight (model.py)
     route_info: float = 0.0  # > 0: the routing information loss with this weight (stage 1; config)
+    router_lr: float | None = None  # lr of the router's text projection (default: lr)
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
 
 
@@ -343,9 +344,14 @@ def train(args: TrainArgs) -> Path:
         stage = state["stage"]
         model.set_stage(0 if args.joint and stage == 1 else stage)
         params = [p for p in model.parameters() if p.requires_grad]
-        fresh = [p for n, p in model.named_parameters() if p.requires_grad and n in new_names]
-        rest = [p for n, p in model.named_parameters() if p.requires_grad and n not in new_names]
+        # three learning rates: --new-lr for what --init lacked, --router-lr for the routing projection
+        # (a 6 x 384 linear map that moves too slowly at the backbone's rate), --lr for the rest
+        named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+        router = [p for n, p in named if n.startswith("router.route.") and n not in new_names]
+        fresh = [p for n, p in named if n in new_names]
+        rest = [p for n, p in named if n not in new_names and not n.startswith("router.route.")]
         groups = [{"params": rest}] + ([{"params": fresh, "lr": args.new_lr or args.lr}] if fresh else [])
+        groups += [{"params": router, "lr": args.router_lr or args.lr}] if router else []
         opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
         if args.resume and state["step"] > 0:
             _load_opt(opt, out / "train_state.safetensors")
@@ -478,6 +484,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--route-info", type=float, default=0.0,
                    help="stage 1: add log K - I(instruction; bank) with this weight, so the router's bank "
                         "choice depends on the target (not in the preprint; routed only)")
+    p.add_argument("--router-lr", type=float, help="learning rate of the router's text projection (default: --lr)")
     p.add_argument("--new-lr", type=float, help="learning rate of modules --init lacks (default: --lr)")
     p.add_argument("--joint", action="store_true",
                    help="stage 1 trains the whole model on all losses (not the preprint's split; stage 2 follows)")
@@ -509,6 +516,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--referent-contrast weights the referents: add --referents F")
     if not 0 <= a.stop_referents <= 0.9:
         raise UserError("--stop-referents must be in [0, 0.9]")
+    if a.router_lr is not None and not (math.isfinite(a.router_lr) and a.router_lr > 0):
+        raise UserError("--router-lr must be a positive number")
     if not 0 <= a.route_info <= 10:
         raise UserError("--route-info must be in [0, 10]")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
@@ -519,7 +528,8 @@ def main(argv: list[str]) -> int:
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
-                     referent_contrast=a.referent_contrast, route_info=a.route_info)
+                     referent_contrast=a.referent_contrast, route_info=a.route_info,
+                     router_lr=a.router_lr)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

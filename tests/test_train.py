@@ -304,11 +304,22 @@ def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path
     from flightapp.errors import UserError
     from flightapp.train import main
 
-    out = tmp_path / "info"
-    train(TrainArgs(dataset, out, stage1_steps=2, stage2_steps=1, batch_size=4, threads=1, route_info=0.5))
-    assert load_checkpoint(out).config.route_info_weight == 0.5
-    history = json.loads((out / "train_state.json").read_text())["history"]
-    assert all(0 < h["route_info"] <= np.log(6) + 1e-4 for h in history if h["stage"] == 1)
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    before = load_file(str(base / "model.safetensors"))
+    moved = {}
+    for router_lr in (None, 1e-2):
+        out = tmp_path / f"info-{router_lr}"
+        train(TrainArgs(dataset, out, stage1_steps=2, stage2_steps=1, batch_size=4, threads=1, init=base,
+                        route_info=0.5, router_lr=router_lr))
+        assert load_checkpoint(out).config.route_info_weight == 0.5
+        history = json.loads((out / "train_state.json").read_text())["history"]
+        assert all(0 < h["route_info"] <= np.log(6) + 1e-4 for h in history if h["stage"] == 1)
+        after = load_file(str(out / "model.safetensors"))
+        moved[router_lr] = np.abs(after["router.route.weight"] - before["router.route.weight"]).max()
+        backbone = "backbone.encoder.layers.0.linear1.weight"
+        assert np.abs(after[backbone] - before[backbone]).max() < 1e-3  # the rest stays at --lr 1e-4
+    assert moved[None] < 1e-3 < 5e-3 < moved[1e-2]  # Adam moves each weight about lr a step
     with pytest.raises(UserError, match="unrouted model has none"):
         main(["--data", str(dataset), "--out", str(tmp_path / "u"), "--unrouted", "--route-info", "0.5",
               "--stage1-steps", "1", "--stage2-steps", "0"])
