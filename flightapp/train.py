@@ -416,7 +416,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "data": ",".join(map(str, args.data)) if isinstance(args.data, list) else str(args.data),
             "init": str(args.init) if args.init else None, "stop_radius_m": args.stop_radius_m, "stage1_steps": args.stage1_steps, "stage2_steps": args.stage2_steps,
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
-            "new_lr": args.new_lr, "negatives": args.negatives, "referents": args.referents,
+            "new_lr": args.new_lr, "router_lr": args.router_lr, "negatives": args.negatives, "referents": args.referents,
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
             "joint": args.joint,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}

@@ -313,6 +313,7 @@ def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path
         train(TrainArgs(dataset, out, stage1_steps=2, stage2_steps=1, batch_size=4, threads=1, init=base,
                         route_info=0.5, router_lr=router_lr))
         assert load_checkpoint(out).config.route_info_weight == 0.5
+        assert json.loads((out / "meta.json").read_text())["router_lr"] == router_lr
         history = json.loads((out / "train_state.json").read_text())["history"]
         assert all(0 < h["route_info"] <= np.log(6) + 1e-4 for h in history if h["stage"] == 1)
         after = load_file(str(out / "model.safetensors"))
