@@ -346,12 +346,13 @@ def train(args: TrainArgs) -> Path:
         params = [p for p in model.parameters() if p.requires_grad]
         # three learning rates: --new-lr for what --init lacked, --router-lr for the routing projection
         # (a 6 x 384 linear map that moves too slowly at the backbone's rate), --lr for the rest
+        def group(name: str) -> str:
+            return "fresh" if name in new_names else "router" if name.startswith("router.route.") else "rest"
+
         named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
-        router = [p for n, p in named if n.startswith("router.route.") and n not in new_names]
-        fresh = [p for n, p in named if n in new_names]
-        rest = [p for n, p in named if n not in new_names and not n.startswith("router.route.")]
-        groups = [{"params": rest}] + ([{"params": fresh, "lr": args.new_lr or args.lr}] if fresh else [])
-        groups += [{"params": router, "lr": args.router_lr or args.lr}] if router else []
+        lrs = {"rest": args.lr, "fresh": args.new_lr or args.lr, "router": args.router_lr or args.lr}
+        groups = [{"params": [p for n, p in named if group(n) == g], "lr": lr} for g, lr in lrs.items()]
+        groups = [g for g in groups if g["params"]]
         opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
         if args.resume and state["step"] > 0:
             _load_opt(opt, out / "train_state.safetensors")

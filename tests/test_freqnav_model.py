@@ -303,14 +303,14 @@ def test_route_info_weight_adds_the_routing_loss_to_stage_one_only() -> None:
     batch = make_batch(4)
     torch.manual_seed(1)
     out = model.forward_train(batch)
-    assert 0 < float(out["route_info"]) <= np.log(6) + 1e-5
+    assert 0 < float(out["route_info"].detach()) <= np.log(6) + 1e-5
     model.config = model.config.replace(route_info_weight=0.0)
     torch.manual_seed(1)  # the same Gumbel noise and flow draws
     plain = model.forward_train(batch)
     assert "route_info" not in plain
-    assert float(out["total"] - plain["total"]) == pytest.approx(0.5 * float(out["route_info"]), rel=1e-4)
+    assert float((out["total"] - plain["total"]).detach()) == pytest.approx(0.5 * float(out["route_info"].detach()), rel=1e-4)
     model.config = model.config.replace(route_info_weight=0.5)
     out["route_info"].backward()
     assert model.router.route.weight.grad.abs().sum() > 0
     control = model.set_stage(2).forward_train(batch)  # stage 2: the control losses alone
-    assert float(control["total"]) == pytest.approx(float(control["flow"] + control["stop"]), rel=1e-5)
+    assert float(control["total"].detach()) == pytest.approx(float((control["flow"] + control["stop"]).detach()), rel=1e-5)
