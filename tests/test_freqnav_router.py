@@ -141,7 +141,7 @@ def test_routing_information_loss_unties_a_collapsed_router() -> None:
         opt.zero_grad()
         routing_information_loss(r.route(e)).backward()
         opt.step()
-    assert float(routing_information_loss(r.route(e))) < 0.2
+    assert float(routing_information_loss(r.route(e)).detach()) < 0.2
     assert len(set(r.route(e).argmax(-1).tolist())) == 6  # every bank in use, chosen by the text
 
 
