@@ -162,7 +162,8 @@ class FreqNavModel(nn.Module):
                 mk = target_mask_loss(per.mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
             if per.grid_mask_logits is not None and "target_mask" in batch:
                 gm = target_mask_loss(per.grid_mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
-            if per.route_logits is not None and cfg.route_info_weight > 0:
+            route_info = per.route_logits is not None and cfg.route_info_weight > 0
+            if route_info:
                 ri = routing_information_loss(per.route_logits, cfg.gumbel_tau)
         with torch.no_grad() if self.stage == 1 else contextlib.nullcontext():
             # the context projection belongs to the action head, so it trains in stages 0 and 2
@@ -182,7 +183,7 @@ class FreqNavModel(nn.Module):
             out["target_mask"] = mk
         if per.grid_mask_logits is not None:
             out["grid_mask"] = gm
-        if per.route_logits is not None and cfg.route_info_weight > 0:
+        if route_info:
             out["route_info"] = ri
         if per.route_probs is not None:
             out["bank_entropy"] = -(per.route_probs * per.route_probs.clamp_min(1e-9).log()).sum(-1).mean().detach()
