@@ -46,7 +46,7 @@ from flightapp.errors import UserError
 from flightapp.workers import share_cores
 
 FORMAT_VERSION = 1
-COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000, "wide": 50_000}  # eval: 10_000+
+COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000, "wide": 50_000, "broad": 60_000}
 GROUNDING_HORIZON = 3
 ACQUIRE_PX = 12  # target pixels (front + down) at which the searching expert has seen the target
 SHARD_SIZE = 2000
@@ -237,10 +237,33 @@ def write_shard(path: Path, episodes: list[dict[str, Any]]) -> int:
     return len(front)
 
 
+def evaluation_overlap(split: str, start_index: int, episodes: int) -> str | None:
+    """Why episodes start_index.. of a split would be evaluation scenarios, or None when they are not.
+
+    Collection and evaluation draw scenarios from one seed space (random_scenario(seed, split)), so a
+    collection index past a split's base can land on the very worlds `flightapp eval` scores.
+    """
+    from flightapp.evaluate import MAX_EVAL_EPISODES, SPLIT_SEED_BASE
+
+    lo, hi = COLLECT_SEED_BASE[split] + start_index, COLLECT_SEED_BASE[split] + start_index + episodes
+    for eval_split, base in SPLIT_SEED_BASE.items():
+        if lo < base + MAX_EVAL_EPISODES and base < hi:
+            first = max(lo, base) - COLLECT_SEED_BASE[split]
+            return (f"{split} episodes from index {first} are {eval_split} evaluation scenarios "
+                    f"(seeds {base}..{base + MAX_EVAL_EPISODES - 1}); pick another --start-index")
+    return None
+
+
 def collect(out_dir: Path, split: str, episodes: int, workers: int, noise: float, beta: float,
             checkpoint: str | None, max_steps: int, start_index: int = 0, search_fraction: float = 0.0,
             randomize: bool = False) -> dict[str, Any]:
-    """Collect `episodes` episodes into out_dir (appending shards after any already there)."""
+    """Collect `episodes` episodes into out_dir (appending shards after any already there).
+
+    Raises UserError for episodes whose scenarios `flightapp eval` scores (evaluation_overlap).
+    """
+    clash = evaluation_overlap(split, start_index, episodes)
+    if clash is not None:
+        raise UserError(clash)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -306,7 +329,8 @@ def main(argv: list[str]) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="data/seen", help="dataset directory (shards are appended)")
     p.add_argument("--split", default="seen", choices=list(COLLECT_SEED_BASE),
-                   help="wide: the seen words and many more (training only; none held out)")
+                   help="wide: the seen words and many more; broad: wide and ~60 more categories (training "
+                        "only; none held out)")
     p.add_argument("--episodes", type=int, default=400)
     p.add_argument("--start-index", type=int, default=0, help="first episode index (to extend a dataset)")
     p.add_argument("--workers", type=int, default=2)

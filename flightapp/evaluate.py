@@ -25,7 +25,10 @@ DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav"
 # benchmark: every episode gets a rough target area (TravelUAV gives a direction prior at every step);
 # scenario: only the hints the scenario itself has (an area, a compass word in the instruction, or none).
 PRIOR_MODES = ("benchmark", "scenario")
-SPLIT_SEED_BASE = {"seen": 10_000, "unseen-object": 20_000, "unseen-map": 30_000, "wide": 40_000}
+SPLIT_SEED_BASE = {"seen": 10_000, "unseen-object": 20_000, "unseen-map": 30_000, "wide": 40_000, "broad": 45_000}
+# An evaluation runs episodes 0..MAX_EVAL_EPISODES-1 of a split at most, so its scenario seeds lie in
+# [base, base + MAX_EVAL_EPISODES); `flightapp collect` refuses those seeds (flightapp/collect.py).
+MAX_EVAL_EPISODES = 1000
 
 
 @dataclass(frozen=True)
@@ -181,7 +184,7 @@ def main(argv: list[str]) -> int:
 
     p = argparse.ArgumentParser(prog="flightapp eval", description=__doc__)
     p.add_argument("--split", default="seen", choices=list(SPLITS),
-                   help="wide: the training-only vocabulary (sim/scenario.py), to check what was learnt")
+                   help="wide, broad: the training-only vocabularies (sim/scenario.py), to check what was learnt")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--policy", action="append", help=f"repeatable; default: {' '.join(DEFAULT_POLICIES)}")
     p.add_argument("--workers", type=int, default=2)
@@ -192,8 +195,8 @@ def main(argv: list[str]) -> int:
                         "scenario's own hints (often none: the policy must search)")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
-    if args.episodes < 1 or args.workers < 1:
-        raise UserError("--episodes and --workers must be >= 1")
+    if not 1 <= args.episodes <= MAX_EVAL_EPISODES or args.workers < 1:
+        raise UserError(f"--episodes must be in 1..{MAX_EVAL_EPISODES} and --workers >= 1")
     policies = args.policy or list(DEFAULT_POLICIES)
     from flightapp.policies import policy_names
 

@@ -29,6 +29,7 @@ from sim.world import (
     GROUND_STYLES,
     TARGET_MAX_DISTANCE_M,
     TARGET_MIN_DISTANCE_M,
+    BROAD_CATEGORY_SIZES,
     WIDE_CATEGORY_SIZES,
     WIDE_COLOURS,
     World,
@@ -62,6 +63,13 @@ SPLITS: dict[str, dict[str, tuple[str, ...]]] = {
     "wide": {
         "styles": ("urban", "snowy", "meadow"),
         "categories": (*_SEEN_CATEGORIES, *WIDE_CATEGORY_SIZES),
+        "colours": (*_SEEN_COLOURS, *WIDE_COLOURS),
+    },
+    # Training only: wide and ~60 more categories (sim/world.py BROAD_CATEGORY_SIZES). A split of its
+    # own, not an extension of wide: the worlds of shards already collected are rebuilt from the seed.
+    "broad": {
+        "styles": ("urban", "snowy", "meadow"),
+        "categories": (*_SEEN_CATEGORIES, *WIDE_CATEGORY_SIZES, *BROAD_CATEGORY_SIZES),
         "colours": (*_SEEN_COLOURS, *WIDE_COLOURS),
     },
 }

@@ -140,8 +140,8 @@ def test_random_scenarios_respect_splits(split):
             assert s.seed >= 1_000_000
         else:
             assert s.seed < 1_000_000
-        if split == "wide":
-            assert s.target_colour in SPLITS["wide"]["colours"] and s.target_category in SPLITS["wide"]["categories"]
+        if split in ("wide", "broad"):
+            assert s.target_colour in SPLITS[split]["colours"] and s.target_category in SPLITS[split]["categories"]
         else:
             assert parse_target(s.instruction) == (s.target_colour, s.target_category), s.instruction
     assert len(styles) >= 2 and len(seeds) == 40
@@ -155,6 +155,16 @@ def test_wide_training_worlds_use_many_words_and_none_held_out():
         categories |= {o.category for o in w.objects}
     assert not colours & set(HELD_OUT_COLOURS) and not categories & set(HELD_OUT_CATEGORIES)
     assert len(colours) > 12 and len(categories) > 12
+
+
+def test_broad_training_worlds_show_the_broad_categories_and_none_held_out():
+    from sim.world import BROAD_CATEGORY_SIZES
+
+    categories = set()
+    for i in range(30):
+        categories |= {o.category for o in random_scenario(i, "broad").world().objects}
+    assert not categories & set(HELD_OUT_CATEGORIES)
+    assert len(categories & set(BROAD_CATEGORY_SIZES)) > 40
 
 
 def test_seen_worlds_show_no_held_out_attributes():

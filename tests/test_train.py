@@ -27,6 +27,24 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def test_collect_refuses_the_scenarios_that_eval_scores(tmp_path: Path) -> None:
+    from flightapp.collect import COLLECT_SEED_BASE, evaluation_overlap
+    from flightapp.evaluate import MAX_EVAL_EPISODES, episode_scenario
+    from sim.scenario import random_scenario
+    from tests.test_mission_cli import assert_one_line_error, flightapp
+
+    # Why: seen collection index 10000 is the very world of seen evaluation episode 0.
+    assert random_scenario(COLLECT_SEED_BASE["seen"] + 10_000, "seen") == episode_scenario("seen", 0)
+    assert evaluation_overlap("seen", 9_900, 300) is not None
+    assert evaluation_overlap("seen", 9_900, 100) is None and evaluation_overlap("seen", 11_000, 300) is None
+    assert "unseen-object" in evaluation_overlap("unseen-map", 13_000, 1)  # seed 20000: another split's eval world
+    out = tmp_path / "leak"
+    assert_one_line_error(flightapp("collect", "--out", str(out), "--episodes", "2", "--start-index", "9999"),
+                          "seen evaluation scenarios")
+    assert not list(out.glob("shard-*.npz"))
+    assert_one_line_error(flightapp("eval", "--episodes", str(MAX_EVAL_EPISODES + 1)), "--episodes")
+
+
 def test_collected_samples_are_labelled_consistently(dataset: Path) -> None:
     data = ShardDataset(dataset)
     b = data.batch(np.arange(4))

@@ -7,6 +7,7 @@ import pytest
 
 from sim.world import (
     ALL_COLOURS,
+    BROAD_CATEGORY_SIZES,
     CATEGORIES,
     CATEGORY_SIZES,
     COLOUR_NAMES,
@@ -120,11 +121,11 @@ def test_vocabulary_sizes():
     assert d[~np.eye(len(rgb), dtype=bool)].min() > 40
 
 
-def test_wide_training_words_keep_the_held_out_words_honest():
+def test_wide_and_broad_training_words_keep_the_held_out_words_honest():
     from sim.scenario import _SYNONYMS, HELD_OUT_CATEGORIES, HELD_OUT_COLOURS
 
     held = (*HELD_OUT_COLOURS, *HELD_OUT_CATEGORIES, *(k for k, v in _SYNONYMS.items() if v in HELD_OUT_CATEGORIES))
-    for word in (*WIDE_COLOURS, *WIDE_CATEGORY_SIZES):
+    for word in (*WIDE_COLOURS, *WIDE_CATEGORY_SIZES, *BROAD_CATEGORY_SIZES):
         assert not any(h in word for h in held), word
         assert word not in COLOUR_NAMES and word not in CATEGORIES and word not in _SYNONYMS, word
     for name, rgb in WIDE_COLOURS.items():
@@ -133,7 +134,8 @@ def test_wide_training_words_keep_the_held_out_words_honest():
     rgb = np.array(list(ALL_COLOURS.values()))
     d = np.linalg.norm(rgb[:, None, :] - rgb[None, :, :], axis=-1)
     assert d[~np.eye(len(rgb), dtype=bool)].min() > 40  # every colour tells apart from every other
-    for name, (length, width, _) in WIDE_CATEGORY_SIZES.items():
+    for name, (length, width, height) in (WIDE_CATEGORY_SIZES | BROAD_CATEGORY_SIZES).items():
+        assert length >= width >= 0.5 and height <= 4.0, name  # seen from above, landable, below cruise
         for h in HELD_OUT_CATEGORIES:
             hl, hw, _ = CATEGORY_SIZES[h]
             assert abs(length / hl - 1) > 0.15 or abs(width / hw - 1) > 0.15, (name, h)
