@@ -110,12 +110,14 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
 
 
 def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_steps: int,
-             checkpoint: str | None = None, progress: bool = True, prior: str = "benchmark") -> dict[str, Any]:
-    """Run every policy on the same `episodes` scenarios; return the table rows and per-episode results."""
+             checkpoint: str | None = None, progress: bool = True, prior: str = "benchmark",
+             start_index: int = 0) -> dict[str, Any]:
+    """Run every policy on the same scenarios (episodes start_index .. start_index + episodes - 1);
+    return the table rows and per-episode results."""
     from mission.metrics import EpisodeResult, aggregate
 
     jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior)
-            for i in range(episodes) for p in policies]
+            for i in range(start_index, start_index + episodes) for p in policies]
     done: list[dict[str, Any]] = []
     bar = _progress(len(jobs), progress)
     if workers <= 1:
@@ -135,7 +137,7 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
         results = [EpisodeResult(d["stopped"], d["final_position"], d["trajectory"], d["target_position"],
                                  d["gt_path_length_m"], d["gt_end_position"], d["landing_error_m"]) for d in eps]
         rows[p] = aggregate(results)
-    return {"split": split, "episodes": episodes, "prior": prior, "rows": rows,
+    return {"split": split, "episodes": episodes, "start_index": start_index, "prior": prior, "rows": rows,
             "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
                                       key=lambda d: (d["policy"], d["index"]))}
 
@@ -161,7 +163,9 @@ def _progress(total: int, enabled: bool):  # type: ignore[no-untyped-def]
 
 def format_table(report: dict[str, Any]) -> str:
     """The paper's table: one line per policy, NE / SR / OSR / SPL for Full, Easy and Hard."""
-    head = f"split {report['split']}, {report['episodes']} episodes, prior {report.get('prior', 'benchmark')}"
+    first = report.get("start_index", 0)
+    span = f" ({first}..{first + report['episodes'] - 1})" if first else ""
+    head = f"split {report['split']}, {report['episodes']} episodes{span}, prior {report.get('prior', 'benchmark')}"
     cols = "policy            | " + " | ".join(f"{g:^27}" for g in ("Full", "Easy", "Hard")) + " | land err"
     sub = "                  | " + " | ".join("  NE    SR    OSR   SPL   n" for _ in range(3)) + " |    m"
     lines = [head, cols, sub, "-" * len(cols)]
@@ -186,6 +190,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--split", default="seen", choices=list(SPLITS),
                    help="wide, broad: the training-only vocabularies (sim/scenario.py), to check what was learnt")
     p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--start-index", type=int, default=0,
+                   help="first episode (default 0; the README's tables use episodes 0..N-1)")
     p.add_argument("--policy", action="append", help=f"repeatable; default: {' '.join(DEFAULT_POLICIES)}")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=200, help="horizon per episode (TravelUAV: 200)")
@@ -195,8 +201,10 @@ def main(argv: list[str]) -> int:
                         "scenario's own hints (often none: the policy must search)")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
-    if not 1 <= args.episodes <= MAX_EVAL_EPISODES or args.workers < 1:
-        raise UserError(f"--episodes must be in 1..{MAX_EVAL_EPISODES} and --workers >= 1")
+    if args.episodes < 1 or args.start_index < 0 or args.start_index + args.episodes > MAX_EVAL_EPISODES:
+        raise UserError(f"--episodes >= 1 and --start-index >= 0, within the first {MAX_EVAL_EPISODES} episodes")
+    if args.workers < 1:
+        raise UserError("--workers must be >= 1")
     policies = args.policy or list(DEFAULT_POLICIES)
     from flightapp.policies import policy_names
 
@@ -204,7 +212,7 @@ def main(argv: list[str]) -> int:
         if name not in policy_names():
             raise UserError(f"unknown policy {name!r} (choose from {', '.join(policy_names())})")
     report = evaluate(policies, args.split, args.episodes, args.workers, args.max_steps, args.checkpoint,
-                      prior=args.prior)
+                      prior=args.prior, start_index=args.start_index)
     print(format_table(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))

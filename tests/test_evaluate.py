@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from tests.test_mission_cli import assert_one_line_error, flightapp
 
 
@@ -29,3 +31,18 @@ def test_eval_scores_the_oracle_and_blind_flight_apart(tmp_path: Path) -> None:
 def test_eval_bad_arguments_are_one_line_errors() -> None:
     assert_one_line_error(flightapp("eval", "--policy", "nope", "--episodes", "1"), "nope")
     assert_one_line_error(flightapp("eval", "--episodes", "0"), "--episodes")
+    assert_one_line_error(flightapp("eval", "--episodes", "10", "--start-index", "995"), "--start-index")
+
+
+def test_eval_start_index_flies_the_later_episodes(tmp_path: Path) -> None:
+    from flightapp.evaluate import episode_scenario
+
+    out = tmp_path / "eval.json"
+    proc = flightapp("eval", "--split", "unseen-map", "--episodes", "2", "--start-index", "5", "--policy", "fixed",
+                     "--workers", "1", "--max-steps", "3", "--json", str(out), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "split unseen-map, 2 episodes (5..6)" in proc.stdout
+    detail = json.loads(out.read_text())["episodes_detail"]
+    assert [d["index"] for d in detail] == [5, 6]
+    for d in detail:
+        assert d["target_position"][:2] == pytest.approx(episode_scenario("unseen-map", d["index"]).target_ne)
