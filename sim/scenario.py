@@ -24,12 +24,12 @@ from sim.faults import Fault, FaultError, parse_faults
 from sim.world import (
     ALL_CATEGORY_SIZES,
     ALL_COLOURS,
+    BROAD_CATEGORY_SIZES,
     CATEGORIES,
     COLOUR_NAMES,
     GROUND_STYLES,
     TARGET_MAX_DISTANCE_M,
     TARGET_MIN_DISTANCE_M,
-    BROAD_CATEGORY_SIZES,
     WIDE_CATEGORY_SIZES,
     WIDE_COLOURS,
     World,
