@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from flightapp.errors import UserError
+from flightapp.evaluate import MAX_EVAL_EPISODES, SPLIT_SEED_BASE
 from flightapp.workers import share_cores
 
 FORMAT_VERSION = 1
@@ -243,8 +244,6 @@ def evaluation_overlap(split: str, start_index: int, episodes: int) -> str | Non
     Collection and evaluation draw scenarios from one seed space (random_scenario(seed, split)), so a
     collection index past a split's base can land on the very worlds `flightapp eval` scores.
     """
-    from flightapp.evaluate import MAX_EVAL_EPISODES, SPLIT_SEED_BASE
-
     lo, hi = COLLECT_SEED_BASE[split] + start_index, COLLECT_SEED_BASE[split] + start_index + episodes
     for eval_split, base in SPLIT_SEED_BASE.items():
         if lo < base + MAX_EVAL_EPISODES and base < hi:
