@@ -54,7 +54,8 @@ class ShardDataset:
     """
 
     def __init__(self, directories: Path | list[Path], stop_radius_m: float = 0.0, negatives: float = 0.0,
-                 referents: float = 0.0, stop_referents: float = 0.0, referent_contrast: float = 0.0) -> None:
+                 referents: float = 0.0, stop_referents: float = 0.0, referent_contrast: float = 0.0,
+                 colour_synonyms: float = 0.0) -> None:
         dirs = [Path(d) for d in (directories if isinstance(directories, list) else [directories])]
         shards = [(d, s) for d in dirs for s in sorted(d.glob("shard-*.npz"))]
         if not shards:
@@ -63,6 +64,14 @@ class ShardDataset:
         self.referents = referents
         self.stop_referents = stop_referents
         self.referent_contrast = referent_contrast
+        self.colour_synonyms = colour_synonyms
+        self._look_alikes: dict[str, tuple[str, ...]] = {}
+        if colour_synonyms > 0:
+            from flightapp.freqnav.lexicon import look_alike_names
+            from sim.scenario import HELD_OUT_COLOURS
+            from sim.world import ALL_COLOURS
+
+            self._look_alikes = look_alike_names(ALL_COLOURS, {c: ALL_COLOURS[c] for c in HELD_OUT_COLOURS})
         self._front: list[bytes] = []
         self._down: list[bytes] = []
         arrays: dict[str, list[np.ndarray]] = {}
@@ -150,7 +159,19 @@ class ShardDataset:
             self._add_referents(idx, out, rng)
         if rng is not None and stop_referents and self.stop_referents > 0:
             self._add_stop_referents(idx, out, rng)
+        if rng is not None and self.colour_synonyms > 0:
+            self._rename_colours(out, rng)
         return out
+
+    def _rename_colours(self, out: dict[str, Any], rng: np.random.Generator) -> None:
+        """Name a share of the colours by a lexicon name of the same look (labels stay true): the model
+        must then read the colour from the lexicon's RGB (config.colour_lexicon), as it has to for a
+        colour word it never flew with."""
+        from flightapp.freqnav.lexicon import rename_colour
+
+        for j, text in enumerate(out["instruction"]):
+            if rng.uniform() < self.colour_synonyms and (renamed := rename_colour(text, self._look_alikes, rng)):
+                out["instruction"][j] = renamed
 
     def _add_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
         from flightapp.referents import pair_mask, visible_pairs
@@ -262,6 +283,8 @@ class TrainArgs:
     referent_contrast: float = 0.0  # share of the referents naming a same-colour other-category object in view
     grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
+    colour_lexicon: bool = False  # add the colour lexicon's RGB to the instruction tokens (added to --init too)
+    colour_synonyms: float = 0.0  # share of instructions whose colour is renamed by a look-alike lexicon name
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
     new_lr: float | None = None  # lr of the modules --init's checkpoint lacks (zero-initialised ones learn slowly)
@@ -295,7 +318,7 @@ def train(args: TrainArgs) -> Path:
     torch.manual_seed(args.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)
     data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents, args.stop_referents,
-                        args.referent_contrast)
+                        args.referent_contrast, args.colour_synonyms)
     out = args.out
     state_path = out / "train_state.json"
     new_names: set[str] = set()  # parameters --init's checkpoint lacks (they train at --new-lr)
@@ -308,6 +331,8 @@ def train(args: TrainArgs) -> Path:
         changes: dict[str, Any] = {}
         if args.film:
             changes["film"] = True
+        if args.colour_lexicon:
+            changes["colour_lexicon"] = True
         if args.target_mask > 0:
             changes["target_mask_weight"] = args.target_mask
         if args.grid_mask > 0:
@@ -419,7 +444,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
             "new_lr": args.new_lr, "router_lr": args.router_lr, "negatives": args.negatives, "referents": args.referents,
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
-            "joint": args.joint,
+            "joint": args.joint, "colour_synonyms": args.colour_synonyms,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -472,6 +497,12 @@ def main(argv: list[str]) -> int:
     p.add_argument("--stop-referents", type=float, default=0.0,
                    help="share of the stop samples renamed to an object elsewhere in the world, stop 0 "
                         "(stage 2; see ShardDataset)")
+    p.add_argument("--colour-lexicon", action="store_true",
+                   help="add the named colour's RGB from a colour lexicon (CSS4) to the instruction tokens "
+                        "(new, or added to --init; tiny backbone)")
+    p.add_argument("--colour-synonyms", type=float, default=0.0,
+                   help="share of instructions whose colour word is renamed by a lexicon name of the same look "
+                        "(needs --colour-lexicon)")
     p.add_argument("--film", action="store_true",
                    help="FiLM-condition the tiny vision encoder on the instruction (new, or added to --init)")
     p.add_argument("--target-mask", type=float, default=0.0,
@@ -521,12 +552,17 @@ def main(argv: list[str]) -> int:
         raise UserError("--router-lr must be a positive number")
     if not 0 <= a.route_info <= 10:
         raise UserError("--route-info must be in [0, 10]")
+    if not 0 <= a.colour_synonyms <= 1:
+        raise UserError("--colour-synonyms must be in [0, 1]")
+    if a.colour_synonyms > 0 and not a.colour_lexicon:
+        raise UserError("--colour-synonyms renames colours the model can then only read from --colour-lexicon")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
         raise UserError("--referents labels the target mask: add --target-mask W (or --grid-mask W)")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
+                     colour_lexicon=a.colour_lexicon, colour_synonyms=a.colour_synonyms,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,

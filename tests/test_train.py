@@ -344,6 +344,44 @@ def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path
               "--stage1-steps", "1", "--stage2-steps", "0"])
 
 
+def test_colour_synonyms_rename_colours_to_look_alikes_and_the_lexicon_is_added_to_an_init(
+        dataset: Path, tmp_path: Path) -> None:
+    from flightapp.errors import UserError
+    from flightapp.freqnav.lexicon import colour_word
+    from flightapp.train import main
+
+    sets = ShardDataset(dataset), ShardDataset(dataset, colour_synonyms=1.0)
+    idx = np.arange(len(sets[0]))
+    for ds in sets:  # the fixture names blue and black, which have no look-alike: half become red
+        ds.arrays["instruction"][: len(idx) // 2] = "search for the red bus, then land on it"
+    plain, renamed = (ds.batch(idx, np.random.default_rng(0)) for ds in sets)
+    names = sets[1]._look_alikes
+    changed = 0
+    for before, after in zip(plain["instruction"], renamed["instruction"]):
+        word = colour_word(before)
+        if names.get(word):
+            changed += 1
+            assert colour_word(after) in names[word] and after.replace(colour_word(after), word) == before
+        else:
+            assert after == before
+    assert changed > 0
+    for key in ("stop", "target_visible", "action"):  # the same look: every label stays
+        assert np.array_equal(plain[key], renamed[key])
+
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    tuned = tmp_path / "tuned"
+    train(TrainArgs(dataset, tuned, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1, init=base,
+                    colour_lexicon=True, colour_synonyms=0.5, new_lr=1e-2))
+    before, after = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
+    assert load_checkpoint(tuned).config.colour_lexicon
+    assert json.loads((tuned / "meta.json").read_text())["colour_synonyms"] == 0.5
+    assert sorted(set(after) - set(before)) == ["backbone.lexicon.bias", "backbone.lexicon.weight"]
+    assert np.abs(after["backbone.lexicon.weight"]).max() > 1e-3  # learnt off its zero init
+    with pytest.raises(UserError, match="--colour-lexicon"):
+        main(["--data", str(dataset), "--out", str(tmp_path / "s"), "--colour-synonyms", "0.3"])
+
+
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
                     resume=resume, threads=1, stop_after=stop_after))

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from flightapp.freqnav.config import GRID, FreqNavConfig
+from flightapp.freqnav.lexicon import FEATURE_DIM, colour_features
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -185,6 +186,12 @@ class TinyBackbone(nn.Module):
         self.embed_scale = 1.0
         self.vision = TinyVisionEncoder(config)
         self.text_proj = nn.Linear(config.text_dim, h)
+        self.lexicon: nn.Linear | None = None
+        if config.colour_lexicon:
+            # zero-initialised: added to a trained checkpoint it changes nothing until it has learnt
+            self.lexicon = nn.Linear(FEATURE_DIM, h)
+            nn.init.zeros_(self.lexicon.weight)
+            nn.init.zeros_(self.lexicon.bias)
         self.type_embed = nn.Parameter(torch.zeros(3, h))  # text / visual / query
         nn.init.normal_(self.type_embed, std=0.02)
         self.vis_pos = nn.Parameter(torch.randn(config.n_vision_tokens, h) * 0.02)
@@ -208,6 +215,9 @@ class TinyBackbone(nn.Module):
         pooled = torch.stack([p for _, p in enc])
         dtype = self.text_proj.weight.dtype
         tokens = self.text_proj(raw.to(dev, dtype)) + self.text_pos[:n]
+        if self.lexicon is not None:
+            colour = torch.from_numpy(colour_features(instructions)).to(dev, dtype)
+            tokens = tokens + self.lexicon(colour)[:, None, :]
         return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype))
 
     def forward_sequence(self, visual: Tensor, text: TextFeatures, queries: Tensor) -> Tensor:

@@ -48,6 +48,9 @@ class FreqNavConfig:
     # model grounds the category but not the colour: `flightapp probe` scores the named object and a
     # same-category object of another colour alike.
     film: bool = False
+    # Not in the preprint: add a learned projection of the named colour's RGB from a general colour
+    # lexicon (flightapp/freqnav/lexicon.py) to every instruction token; tiny backbone only
+    colour_lexicon: bool = False
 
     # Qwen2.5-VL backbone
     qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
@@ -130,6 +133,8 @@ class FreqNavConfig:
             raise ValueError("grid_mask_to_queries needs grid_mask_weight > 0 (the grid mask head)")
         if self.grounded_source == "mask" and self.target_mask_weight <= 0:
             raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
+        if self.colour_lexicon and self.backbone != "tiny":
+            raise ValueError("colour_lexicon is for the tiny backbone (a pretrained VLM knows its colours)")
 
     # derived shapes -------------------------------------------------------------------------
     @property

@@ -1,0 +1,78 @@
+"""Colour lexicon: the RGB value a colour word names, from matplotlib's CSS4 table (148 names).
+
+A pretrained vision-language backbone (the paper's Qwen2.5-VL) knows what "orange" looks like
+before it ever flies; the ``tiny`` backbone's vision encoder is trained here from scratch, so a
+colour word it never saw in a demonstration is only a MiniLM embedding to it. The lexicon is that
+missing outside knowledge, and only that: a general colour-name table, not this simulator's palette
+(CSS "orange" is (255, 165, 0), the world renders (245, 125, 25)). With ``config.colour_lexicon``
+the tiny backbone adds a learned projection of the named colour's lexicon RGB to every instruction
+token (flightapp/freqnav/backbones.py), and training renames a share of the colours to CSS names of
+about the same look (``--colour-synonyms``), so the model has to read the RGB and not the word.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+
+import numpy as np
+from matplotlib.colors import CSS4_COLORS, to_rgb
+
+LEXICON_RGB: dict[str, tuple[float, float, float]] = {name: to_rgb(hex_) for name, hex_ in CSS4_COLORS.items()}
+FEATURE_DIM = 4  # centred RGB in [-1, 1] and a "a colour was named" flag
+_WORD = re.compile(r"[a-z]+")
+
+
+def colour_word(instruction: str) -> str | None:
+    """The first word of the instruction that names a lexicon colour, None if it names none."""
+    return next((w for w in _WORD.findall(instruction.lower()) if w in LEXICON_RGB), None)
+
+
+def colour_features(instructions: list[str]) -> np.ndarray:
+    """(B, FEATURE_DIM) float32: each instruction's named colour as 2 * rgb - 1 and a flag (zeros: none)."""
+    out = np.zeros((len(instructions), FEATURE_DIM), np.float32)
+    for i, text in enumerate(instructions):
+        word = colour_word(text)
+        if word is not None:
+            out[i, :3] = 2.0 * np.asarray(LEXICON_RGB[word], np.float32) - 1.0
+            out[i, 3] = 1.0
+    return out
+
+
+def look_alike_names(rendered: Mapping[str, tuple[int, int, int]], held_out: Mapping[str, tuple[int, int, int]],
+                     max_rgb_distance: float = 50.0, held_out_margin: float = 60.0) -> dict[str, tuple[str, ...]]:
+    """For each rendered colour word (0-255 RGB as the camera shows it), the lexicon names whose RGB is
+    within ``max_rgb_distance`` of that look: renames that keep a training label true.
+
+    Never offered: a name the world itself renders (it has its own look), a name containing a
+    held-out word, or one within ``held_out_margin`` of a held-out colour's rendered or lexicon RGB,
+    so that training never shows what a held-out colour looks like.
+    """
+    def rgb255(name: str) -> np.ndarray:
+        return np.asarray(LEXICON_RGB[name]) * 255.0
+
+    avoid = [np.asarray(v, float) for v in held_out.values()] + [rgb255(h) for h in held_out if h in LEXICON_RGB]
+    out: dict[str, tuple[str, ...]] = {}
+    for word, look in rendered.items():
+        if word in held_out:
+            continue
+        names = []
+        for name in LEXICON_RGB:
+            if name in rendered or any(h in name for h in held_out):
+                continue
+            v = rgb255(name)
+            if np.linalg.norm(v - np.asarray(look, float)) <= max_rgb_distance and \
+                    all(np.linalg.norm(v - a) > held_out_margin for a in avoid):
+                names.append(name)
+        out[word] = tuple(names)
+    return out
+
+
+def rename_colour(instruction: str, names: Mapping[str, tuple[str, ...]], rng: np.random.Generator) -> str | None:
+    """The instruction with its colour word replaced by one of its look-alike names, picked by rng;
+    None when its colour word has none."""
+    word = colour_word(instruction)
+    choices = names.get(word, ()) if word is not None else ()
+    if not choices:
+        return None
+    return re.sub(rf"\b{word}\b", choices[int(rng.integers(len(choices)))], instruction, count=1)
