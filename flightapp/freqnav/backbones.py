@@ -19,7 +19,6 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from flightapp.freqnav.config import GRID, FreqNavConfig
-from flightapp.freqnav.lexicon import FEATURE_DIM, colour_features
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -188,6 +187,9 @@ class TinyBackbone(nn.Module):
         self.text_proj = nn.Linear(config.text_dim, h)
         self.lexicon: nn.Linear | None = None
         if config.colour_lexicon:
+            # imported here: the lexicon loads matplotlib (0.3 s), which no shipped checkpoint needs
+            from flightapp.freqnav.lexicon import FEATURE_DIM
+
             # zero-initialised: added to a trained checkpoint it changes nothing until it has learnt
             self.lexicon = nn.Linear(FEATURE_DIM, h)
             nn.init.zeros_(self.lexicon.weight)
@@ -216,6 +218,8 @@ class TinyBackbone(nn.Module):
         dtype = self.text_proj.weight.dtype
         tokens = self.text_proj(raw.to(dev, dtype)) + self.text_pos[:n]
         if self.lexicon is not None:
+            from flightapp.freqnav.lexicon import colour_features
+
             colour = torch.from_numpy(colour_features(instructions)).to(dev, dtype)
             tokens = tokens + self.lexicon(colour)[:, None, :]
         return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype))
