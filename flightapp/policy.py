@@ -12,6 +12,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mission.action import Waypoint
+from mission.leads import Sighting
 from mission.spec import DirectionPrior
 from mission.state_machine import PolicyOutput
 
@@ -53,6 +54,7 @@ class PolicyResult:
     bank: int | None = None  # FreqNav's chosen frequency bank
     heatmap: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
+    sighting: Sighting | None = None  # where the policy sees the named object on the ground (a search may follow it)
 
     def for_state_machine(self) -> PolicyOutput:
         return PolicyOutput(self.waypoint, float(self.stop_prob), bool(self.grounded), self.confidence)

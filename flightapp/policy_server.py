@@ -359,11 +359,12 @@ def _jsonable(v: Any) -> Any:
 
 
 def _result_fields(res: PolicyResult, want_heatmap: bool) -> dict[str, Any]:
-    wp = res.waypoint
+    wp, s = res.waypoint, res.sighting
     return {"waypoint": [float(wp.dx), float(wp.dz), float(wp.dyaw)], "stop_prob": float(res.stop_prob),
             "grounded": bool(res.grounded), "confidence": None if res.confidence is None else float(res.confidence),
             "bank": None if res.bank is None else int(res.bank), "info": _jsonable(res.info),
-            "heatmap": wire.array_field(res.heatmap) if want_heatmap and res.heatmap is not None else None}
+            "heatmap": wire.array_field(res.heatmap) if want_heatmap and res.heatmap is not None else None,
+            **({} if s is None else {"sighting": [float(s.north_m), float(s.east_m), float(s.prob), s.view]})}
 
 
 # -- CLI ------------------------------------------------------------------------------------------

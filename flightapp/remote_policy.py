@@ -24,6 +24,7 @@ from flightapp.errors import UserError
 from flightapp.mcap_log import encode_jpeg
 from flightapp.policy import Observation, PolicyResult, PolicyUnavailable
 from mission.action import DEFAULT_ACTION_SPEC, Waypoint
+from mission.leads import Sighting
 
 RESET_TIMEOUT_S = 60.0  # the server warms its model up for a new instruction (seconds on a CPU)
 JPEG_QUALITY = 90  # what the FreqNav checkpoints were trained on
@@ -206,12 +207,14 @@ class RemotePolicy:
                   "server": timing, "reconnects": self.reconnects, "stale_dropped": self.stale_dropped,
                   "reconnected": self._just_reconnected}
         self._just_reconnected = False
-        heat = reply["heatmap"]
+        heat, seen = reply["heatmap"], reply.get("sighting")
         dx, dz, dyaw = reply["waypoint"]
         return PolicyResult(Waypoint(float(dx), float(dz), float(dyaw)), float(reply["stop_prob"]),
                             bool(reply["grounded"]), confidence=reply["confidence"], bank=reply["bank"],
                             heatmap=None if heat is None else wire.array_from_field(heat),
-                            info={**reply["info"], "remote": remote})
+                            info={**reply["info"], "remote": remote},
+                            sighting=None if seen is None else Sighting(float(seen[0]), float(seen[1]),
+                                                                        float(seen[2]), str(seen[3])))
 
 
 def _close(a: Any, b: Any) -> bool:

@@ -24,6 +24,7 @@ from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from flightapp.policy import Observation, Policy, PolicyResult, PolicyUnavailable
 from flightapp.vehicle import Telemetry, Vehicle, VehicleError
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
+from mission.leads import LeadTracker
 from mission.search import SearchPlan, parse_compass
 from mission.spec import MissionSpec, RoughTarget, direction_prior, wrap_pi
 from mission.state_machine import (
@@ -177,6 +178,7 @@ class MissionRunner:
         self._pending: asyncio.Future | None = None
         self._last_result: PolicyResult | None = None
         self._search: SearchPlan | None = None
+        self._leads = LeadTracker()  # used only while a search pattern stands in for the prior
         self.latest: dict[str, object] = {}  # for the monitor: last observation/result/setpoint
 
     # -- main loop ---------------------------------------------------------------------------
@@ -205,6 +207,7 @@ class MissionRunner:
                 # deadline, and yield to the operator if it lasts past policy_yield_s.
                 if fault is None:
                     result = await self._ask_policy(obs)
+                    self._follow_sightings(obs, result)
                 else:
                     self._log_json("/policy/output", {"step": obs.step, "policy": self.policy.name,
                                                       "answered": False, "skipped": fault})
@@ -258,7 +261,9 @@ class MissionRunner:
                 "prior": None if prior is None else {"eta_rad": prior.eta_rad, "label": prior.label,
                                                       "distance_m": prior.distance_m},
                 **({} if self._search is None else {"search_point": self._search.points[0],
-                                                     "search_points_visited": self._search.visited}),
+                                                     "search_points_visited": self._search.visited,
+                                                     "lead": None if self._leads.lead is None else
+                                                     [self._leads.lead.north_m, self._leads.lead.east_m]}),
                 "position_ned": obs.position_ned, "velocity_ned": obs.velocity_ned, "yaw_rad": obs.yaw_rad,
                 "altitude_m": obs.altitude_m, "state": obs.state_vector(),
             }, t_ns)
@@ -279,12 +284,25 @@ class MissionRunner:
             self._search = SearchPlan.start(north, east, yaw, bearing)
             kind = "a sector sweep along the given bearing" if bearing is not None else "an expanding square"
             self._event(f"no rough target given: the policy's prior follows {kind}")
+        lead = self._leads.area()
+        if lead is not None:
+            return lead  # the pattern waits where it was while a sighting is followed
         before = self._search.visited
         target = self._search.prior_target(north, east)
         if self._search.visited != before:
             self._event(f"search point {self._search.visited} reached; next ({target.north_m:.0f}, "
                         f"{target.east_m:.0f}) m")
         return target
+
+    def _follow_sightings(self, obs: Observation, result: PolicyResult | None) -> None:
+        """During a search, a target the policy keeps seeing outside the pattern's area becomes the
+        prior's area until it is landed on or dropped (mission/leads.py)."""
+        if self._search is None or self.sm.phase not in (Phase.SEARCH, Phase.REACH):
+            return
+        sighting = None if result is None else result.sighting
+        text = self._leads.update(sighting, float(obs.position_ned[0]), float(obs.position_ned[1]))
+        if text is not None:
+            self._event(text)
 
     async def _ask_policy(self, obs: Observation) -> PolicyResult | None:
         """Ask with a deadline. Lockstep: inline (no sim time passes). Wall clock: in a worker thread;

@@ -18,6 +18,7 @@ server -> client:
   reset_ok {}
   result   {seq, capture_time_s, waypoint: [dx, dz, dyaw], stop_prob, grounded, confidence|None,
             bank|None, info: {...}, heatmap: {shape, data}|None,
+            sighting?: [north_m, east_m, prob, view ("front"|"down")] (the target mask's ground fix),
             timing: {decode_s, queue_s, infer_s, encode_s, batch_size}}
   health_ok {status: "ok", model, clients, requests, uptime_s}
   error    {error: str, seq?: int, fatal: bool}     fatal: the server closes the connection
@@ -112,6 +113,11 @@ def _dict(v: Any) -> bool:
     return isinstance(v, dict)
 
 
+def _sighting(v: Any) -> bool:
+    return (isinstance(v, list) and len(v) == 4 and all(_finite(x) for x in v[:3]) and 0.0 <= v[2] <= 1.0
+            and v[3] in ("front", "down"))
+
+
 def _size(v: Any) -> bool:
     return isinstance(v, list) and len(v) == 2 and all(_int(x) and 0 < x <= 4096 for x in v)
 
@@ -129,7 +135,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
     "reset_ok": {},
     "result": {"seq": _int, "capture_time_s": _finite, "waypoint": _vec3, "stop_prob": _finite,
                "grounded": _bool, "confidence": _opt(_finite), "bank": _opt(_int), "info": _dict,
-               "heatmap": _opt(_array), "timing": _dict},
+               "heatmap": _opt(_array), "timing": _dict, "sighting?": _sighting},
     "health_ok": {"status": _text, "model": _text, "clients": _int, "requests": _int, "uptime_s": _finite},
     "error": {"error": lambda v: isinstance(v, str), "seq?": _int, "fatal": _bool},
 }

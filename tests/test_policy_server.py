@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 from collections.abc import Iterator
@@ -138,6 +139,10 @@ def test_freqnav_served_matches_the_local_policy() -> None:
                                [b.waypoint.dx, b.waypoint.dz, b.waypoint.dyaw], atol=1e-4)
             assert a.bank == b.bank and abs(a.stop_prob - b.stop_prob) < 1e-5
             assert a.heatmap is not None and np.allclose(a.heatmap, b.heatmap, atol=1e-5)
+            assert (a.sighting is None) == (b.sighting is None)  # the target mask's ground fix travels too
+            if b.sighting is not None:
+                assert a.sighting.view == b.sighting.view and abs(a.sighting.prob - b.sighting.prob) < 1e-5
+                assert math.dist((a.sighting.north_m, a.sighting.east_m), (b.sighting.north_m, b.sighting.east_m)) < 1e-3
 
 
 def test_a_late_reply_is_dropped_and_never_executed() -> None:

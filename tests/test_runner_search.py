@@ -13,6 +13,7 @@ from flightapp.mcap_read import read_messages
 from flightapp.policy import Observation, PolicyResult
 from flightapp.runner import MissionRunner, RunnerConfig
 from mission.action import Waypoint
+from mission.leads import LEAD_OVERHEAD_STEPS, Sighting
 from mission.search import POINT_SPACING_M, SEARCH_LANE_M
 from mission.spec import MissionSpec, RoughTarget, Timeouts
 from sim.scenario import default_scenario
@@ -82,3 +83,56 @@ def test_a_compass_word_gives_a_sweep_along_its_bearing() -> None:
     _fly(policy, MissionSpec("the red truck is east of here, land on it", timeouts=Timeouts(max_steps=5)))
     eta = policy.priors[0].eta_rad  # relative to a vehicle facing north: about +90 degrees
     assert math.isclose(eta, math.pi / 2, abs_tol=0.2)
+
+
+class Spotter(PriorFollower):
+    """A PriorFollower whose target mask 'sees' a fixed ground spot (west of the pattern's first legs)
+    from step `from_step` on; after `until_step` it sees nothing."""
+
+    def __init__(self, spot: tuple[float, float], from_step: int, until_step: int) -> None:
+        super().__init__(needs_prior=True)
+        self.spot, self.from_step, self.until_step = spot, from_step, until_step
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        result = super().predict(obs)
+        if self.from_step <= obs.step < self.until_step:
+            result.sighting = Sighting(self.spot[0], self.spot[1], 0.8, "front")
+        return result
+
+
+def test_a_search_breaks_off_for_what_the_policy_sees_and_drops_it_if_the_policy_never_stops(
+        tmp_path: Path) -> None:
+    spot = (20.0, -60.0)  # 63 m out, nowhere near the expanding square's first point (40, 0)
+    policy = Spotter(spot, from_step=12, until_step=10_000)
+    log = FlightLog.open(tmp_path, "lead")
+    try:
+        _fly(policy, MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=80)), log)
+    finally:
+        log.close()
+    observations = [m.data for m in read_messages(log.path, ["/observation"])]
+    led = [o for o in observations if o.get("lead") is not None]
+    assert led and all(math.dist(o["lead"], spot) < 1.0 for o in led)
+    # While it follows the lead the prior points at the spot (the pattern waits), and the vehicle gets there.
+    assert all(o["search_point"] == led[0]["search_point"] for o in led)
+    assert min(math.dist(o["position_ned"][:2], spot) for o in led) < 10.0
+    # Hovered over for LEAD_OVERHEAD_STEPS answers without a stop, it is dropped for good although the
+    # policy still "sees" it, and the pattern resumes.
+    assert observations[-1].get("lead") is None and observations[-1]["search_points_visited"] > led[0][
+        "search_points_visited"]
+    events = [m.data.message for m in read_messages(log.path, ["/events"])]
+    assert sum("following a sighting of the target at (20, -60) m" in e for e in events) == 1
+    assert any(f"{LEAD_OVERHEAD_STEPS} answers over it without a stop" in e for e in events)
+
+
+def test_an_operator_area_is_never_replaced_by_a_sighting(tmp_path: Path) -> None:
+    policy = Spotter((20.0, -60.0), from_step=0, until_step=10_000)
+    rough = RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)
+    log = FlightLog.open(tmp_path, "area")
+    try:
+        _fly(policy, MissionSpec("land on the red truck", rough_target=rough, timeouts=Timeouts(max_steps=20)), log)
+    finally:
+        log.close()
+    observations = [m.data for m in read_messages(log.path, ["/observation"])]
+    assert observations and all("lead" not in o for o in observations)
+    for o in observations:
+        assert math.isclose(o["prior"]["distance_m"], math.dist(o["position_ned"][:2], (130.0, 75.0)), abs_tol=0.5)

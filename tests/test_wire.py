@@ -48,6 +48,20 @@ def test_heatmap_shape_must_match_its_bytes() -> None:
                                 grounded=False, confidence=None, bank=None, info={}, heatmap=bad, timing={}))
 
 
+@pytest.mark.parametrize("sighting, ok", [
+    ([12.5, -40.0, 0.8, "front"], True), ([0.0, 0.0, 1.0, "down"], True), ([0.0, 0.0, 1.5, "down"], False),
+    ([float("nan"), 0.0, 0.5, "down"], False), ([0.0, 0.0, 0.5, "side"], False), ([0.0, 0.0, 0.5], False),
+])
+def test_a_result_may_carry_a_checked_sighting(sighting, ok) -> None:  # type: ignore[no-untyped-def]
+    data = wire.encode("result", seq=1, capture_time_s=0.0, waypoint=[0.0, 0.0, 0.0], stop_prob=0.0, grounded=False,
+                       confidence=None, bank=None, info={}, heatmap=None, timing={}, sighting=sighting)
+    if ok:
+        assert wire.decode(data)["sighting"] == sighting
+    else:
+        with pytest.raises(wire.WireError, match="sighting"):
+            wire.decode(data)
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=2048))
 def test_random_bytes_never_crash_the_parser(data: bytes) -> None:

@@ -23,6 +23,7 @@ from flightapp.freqnav.config import VIEW_PX
 from flightapp.freqnav.inputs import history_vector
 from flightapp.freqnav.model import FreqNavModel
 from flightapp.freqnav.router import BANK_NAMES
+from flightapp.freqnav.sighting import mask_sighting
 from flightapp.policy import Observation, PolicyResult
 from flightapp.workers import THREADS_ENV
 from mission.action import Waypoint
@@ -114,7 +115,7 @@ class FreqNavPolicy:
         hi = [cfg.dx_range[1], cfg.dz_range[1], cfg.dyaw_range[1]]
         latency = time.perf_counter() - t0
         out = []
-        for i, (_, ep) in enumerate(items):
+        for i, (o, ep) in enumerate(items):
             # float32 denormalisation can overshoot a bound by an ulp; the envelope expects the exact range
             a = np.clip(pred.actions[i, 0].double().cpu().numpy(), lo, hi)
             ep.prev = self.model.normalizer.normalize(pred.actions[i, 0].float()).cpu().numpy().astype(np.float32)
@@ -128,9 +129,13 @@ class FreqNavPolicy:
                     "heatmap_peak": peak, "heatmap_peak_cell": (int(row), int(col)),
                     "heatmap_peak_view": "front" if row < heat.shape[0] // 2 else "down",
                     "latency_s": latency, "batch_size": len(items)}
+            sighting = None
+            if pred.target_mask is not None:
+                sighting = mask_sighting(pred.target_mask[i].float().cpu().numpy(), o.position_ned, o.yaw_rad,
+                                         o.altitude_m)
             out.append(PolicyResult(Waypoint(float(a[0]), float(a[1]), float(a[2])), float(pred.stop_prob[i]),
                                     bool(score > self.threshold), confidence=score,
-                                    bank=bank if bank >= 0 else None, heatmap=heat, info=info))
+                                    bank=bank if bank >= 0 else None, heatmap=heat, info=info, sighting=sighting))
         return out
 
 

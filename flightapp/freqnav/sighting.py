@@ -1,0 +1,50 @@
+"""Where FreqNav's target mask puts the named object on the ground (a `Sighting` for the search).
+
+The mask head scores each cell of the 16 x 8 grid of the stacked views (front rows on top, each
+cell 28 px of a 224 px view). Every cell's centre is cast as a camera ray and intersected with
+flat ground at the vehicle's altitude (the rig of sim/camera.py, the one the model was trained
+on); the best-scored cell whose fix lies within range is the sighting. Cells near the horizon are
+left out rather than trusted: there one mask row spans hundreds of metres, and a far peak would
+hide a nearer, usable one. The airframe's tilt is ignored: at cruise speed it moves a fix by well
+under a cell.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mission.leads import SIGHT_MAX_RANGE_M, Sighting
+from sim.camera import DOWN_CAMERA, FRONT_CAMERA, CameraModel
+
+MIN_RAY_DOWN = 0.05  # rays flatter than this (about 3 deg below the horizon) have no ground fix
+
+
+def _cell_rays(cam: CameraModel, rows: int, cols: int) -> np.ndarray:
+    """(rows, cols, 3) body-frame rays through the cell centres (pixel centres at integer coordinates)."""
+    cell = cam.height / rows
+    v, u = np.mgrid[0:rows, 0:cols] * cell + cell / 2 - 0.5
+    pix = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], axis=-1)
+    return pix @ cam.R_body_cam.T
+
+
+def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
+                  max_range_m: float = SIGHT_MAX_RANGE_M) -> Sighting | None:
+    """The best-scored mask cell whose ground fix is within max_range_m, or None if no cell has one."""
+    mask = np.asarray(mask, dtype=np.float64)
+    if not math.isfinite(altitude_m) or altitude_m <= 0.0 or not math.isfinite(yaw_rad):
+        return None
+    rows, cols = mask.shape[0] // 2, mask.shape[1]
+    rays = np.concatenate([_cell_rays(FRONT_CAMERA, rows, cols), _cell_rays(DOWN_CAMERA, rows, cols)])
+    down = rays[..., 2]
+    t = altitude_m / np.where(down >= MIN_RAY_DOWN, down, np.nan)
+    fwd, right = t * rays[..., 0], t * rays[..., 1]
+    ok = np.isfinite(t) & (np.hypot(fwd, right) <= max_range_m)
+    if not ok.any():
+        return None
+    r, c = np.unravel_index(int(np.where(ok, mask, -1.0).argmax()), mask.shape)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    north = float(position_ned[0]) + float(fwd[r, c] * cy - right[r, c] * sy)
+    east = float(position_ned[1]) + float(fwd[r, c] * sy + right[r, c] * cy)
+    return Sighting(north, east, float(mask[r, c]), "front" if r < rows else "down")

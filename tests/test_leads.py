@@ -1,0 +1,104 @@
+"""Leads: following the policy's sightings during a search (pure logic)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from flightapp.freqnav.sighting import mask_sighting
+from mission.leads import LEAD_OVERHEAD_STEPS, LEAD_PATIENCE_STEPS, SIGHT_PROB, LeadTracker, Sighting
+from sim.camera import DOWN_CAMERA, FRONT_CAMERA
+
+
+def _s(n: float, e: float, p: float = 0.8, view: str = "front") -> Sighting:
+    return Sighting(n, e, p, view)
+
+
+def test_two_agreeing_sightings_start_a_lead_at_their_mean() -> None:
+    t = LeadTracker()
+    assert t.update(_s(50.0, 10.0), 0.0, 0.0) is None and t.area() is None
+    text = t.update(_s(54.0, 14.0), 5.0, 0.0)
+    assert text is not None and "following" in text
+    area = t.area()
+    assert area is not None and (area.north_m, area.east_m) == (52.0, 12.0) and area.radius_m == 40.0
+
+
+def test_weak_far_or_scattered_sightings_start_nothing() -> None:
+    t = LeadTracker()
+    for k in range(6):
+        t.update(_s(50.0, 0.0, p=SIGHT_PROB - 0.05), 0.0, 0.0)
+        t.update(_s(300.0, 0.0), 0.0, 0.0)  # beyond SIGHT_MAX_RANGE_M
+        t.update(_s(40.0 + 60.0 * (k % 2), 0.0), 0.0, 0.0)  # alternating 60 m apart
+    assert t.area() is None
+    t.update(None, 0.0, 0.0)
+    t.update(_s(40.0, 0.0), 0.0, 0.0)
+    t.update(None, 0.0, 0.0)  # a gap resets the count
+    t.update(_s(40.0, 0.0), 0.0, 0.0)
+    assert t.area() is None
+
+
+def test_a_lead_moves_toward_new_sightings_more_for_the_nadir_view() -> None:
+    t = LeadTracker()
+    t.update(_s(50.0, 0.0), 0.0, 0.0)
+    t.update(_s(50.0, 0.0), 0.0, 0.0)
+    t.update(_s(60.0, 0.0, view="front"), 10.0, 0.0)
+    assert math.isclose(t.area().north_m, 53.0)  # type: ignore[union-attr]
+    t.update(_s(63.0, 0.0, view="down"), 20.0, 0.0)
+    assert math.isclose(t.area().north_m, 59.0)  # type: ignore[union-attr]
+    t.update(_s(150.0, 0.0), 30.0, 0.0)  # outside the gate: not this object
+    assert math.isclose(t.area().north_m, 59.0)  # type: ignore[union-attr]
+
+
+def test_an_unseen_lead_is_dropped_and_its_place_ignored_afterwards() -> None:
+    t = LeadTracker()
+    t.update(_s(50.0, 0.0), 0.0, 0.0)
+    t.update(_s(50.0, 0.0), 0.0, 0.0)
+    texts = [t.update(None, 0.0, 0.0) for _ in range(LEAD_PATIENCE_STEPS)]
+    assert texts[-1] is not None and "dropped" in texts[-1] and all(x is None for x in texts[:-1])
+    assert t.area() is None and t.rejected == [(50.0, 0.0)]
+    for _ in range(4):
+        t.update(_s(55.0, 5.0), 0.0, 0.0)  # the same place again: ignored
+    assert t.area() is None
+    t.update(_s(-50.0, 0.0), 0.0, 0.0)
+    t.update(_s(-50.0, 0.0), 0.0, 0.0)  # somewhere else: followed
+    assert t.area() is not None
+
+
+def test_a_lead_hovered_over_without_a_stop_is_dropped() -> None:
+    t = LeadTracker()
+    t.update(_s(50.0, 0.0), 0.0, 0.0)
+    t.update(_s(50.0, 0.0), 0.0, 0.0)
+    texts = [t.update(_s(50.0, 0.0, view="down"), 48.0, 0.0) for _ in range(LEAD_OVERHEAD_STEPS)]
+    assert texts[-1] is not None and "without a stop" in texts[-1]
+    assert t.area() is None
+
+
+def test_mask_sighting_projects_the_peak_cell_onto_the_ground() -> None:
+    # Nadir view: straight below, offset to the right (east at yaw 0) and back (south).
+    mask = np.zeros((16, 8))
+    mask[8 + 3, 6] = 0.9
+    s = mask_sighting(mask, np.array([10.0, 20.0, -30.0]), 0.0, 30.0)
+    assert s is not None and s.view == "down" and s.prob == 0.9
+    u, v = 6.5 * 28 - 0.5, 3.5 * 28 - 0.5
+    assert math.isclose(s.east_m - 20.0, (u - DOWN_CAMERA.cx) / DOWN_CAMERA.fx * 30.0, rel_tol=1e-6)
+    assert math.isclose(s.north_m - 10.0, -(v - DOWN_CAMERA.cy) / DOWN_CAMERA.fy * 30.0, rel_tol=1e-6)
+    # Front view, heading east, the cell just left of centre one row below the optical axis: ahead
+    # (east) at the range the depression angle gives, a little to the left (north).
+    mask = np.zeros((16, 8))
+    mask[4, 3] = 0.7
+    s = mask_sighting(mask, np.zeros(3), math.pi / 2, 25.0)
+    assert s is not None and s.view == "front"
+    depression = math.radians(25.0) + math.atan2(4.5 * 28 - 0.5 - FRONT_CAMERA.cy, FRONT_CAMERA.fy)
+    assert math.isclose(s.east_m, 25.0 / math.tan(depression), rel_tol=0.02)
+    assert 0.1 * s.east_m < s.north_m < 0.2 * s.east_m  # half a cell: atan(14 / 112) off the axis
+
+
+def test_mask_sighting_skips_cells_beyond_range_for_a_nearer_one() -> None:
+    mask = np.zeros((16, 8))
+    mask[0, 2] = 0.95  # above the horizon: no ground fix
+    mask[2, 4] = 0.9  # a few degrees below it: hundreds of metres out at 25 m altitude
+    mask[5, 1] = 0.4
+    s = mask_sighting(mask, np.zeros(3), 0.0, 25.0)
+    assert s is not None and s.prob == 0.4 and 0.0 < s.north_m < 40.0 and s.east_m < 0.0
+    assert mask_sighting(np.where(np.arange(16)[:, None] < 3, 0.9, 0.0), np.zeros(3), 0.0, 25.0).prob == 0.0
