@@ -150,7 +150,7 @@ async def _dashboard_over_the_monitor_link() -> None:
             await wait_for(lambda: "LAND" in panel(app, "phase"), pilot=pilot)
             await pilot.press("q")
     finally:
-        if not task.done():
+        if not task.done() and runner.sm.phase not in (Phase.LAND, Phase.LANDED):  # still landing: leave it
             operator.post("land")
         await asyncio.wait_for(task, 120)
         await server.close()
