@@ -297,7 +297,7 @@ class MissionRunner:
     def _follow_sightings(self, obs: Observation, result: PolicyResult | None) -> None:
         """During a search, a target the policy keeps seeing outside the pattern's area becomes the
         prior's area until it is landed on or dropped (mission/leads.py)."""
-        if self._search is None or self.sm.phase not in (Phase.SEARCH, Phase.REACH):
+        if self._search is None:
             return
         sighting = None if result is None else result.sighting
         text = self._leads.update(sighting, float(obs.position_ned[0]), float(obs.position_ned[1]))
