@@ -11,6 +11,7 @@ under a cell.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -29,6 +30,12 @@ def _cell_rays(cam: CameraModel, rows: int, cols: int) -> np.ndarray:
     return pix @ cam.R_body_cam.T
 
 
+@functools.cache
+def _grid_rays(rows: int, cols: int) -> np.ndarray:
+    """(2 rows, cols, 3): the front view's cell rays over the down view's, as the mask stacks them."""
+    return np.concatenate([_cell_rays(FRONT_CAMERA, rows, cols), _cell_rays(DOWN_CAMERA, rows, cols)])
+
+
 def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
                   max_range_m: float = SIGHT_MAX_RANGE_M) -> Sighting | None:
     """The best-scored mask cell whose ground fix is within max_range_m, or None if no cell has one."""
@@ -36,7 +43,7 @@ def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, al
     if not math.isfinite(altitude_m) or altitude_m <= 0.0 or not math.isfinite(yaw_rad):
         return None
     rows, cols = mask.shape[0] // 2, mask.shape[1]
-    rays = np.concatenate([_cell_rays(FRONT_CAMERA, rows, cols), _cell_rays(DOWN_CAMERA, rows, cols)])
+    rays = _grid_rays(rows, cols)
     down = rays[..., 2]
     t = altitude_m / np.where(down >= MIN_RAY_DOWN, down, np.nan)
     fwd, right = t * rays[..., 0], t * rays[..., 1]
