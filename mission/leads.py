@@ -69,14 +69,14 @@ class LeadTracker:
         if self.lead is None:
             return self._confirm(s)
         lead = self.lead
-        if s is not None and _dist(s.north_m, s.east_m, lead.north_m, lead.east_m) < LEAD_GATE_M:
+        if s is not None and math.dist((s.north_m, s.east_m), (lead.north_m, lead.east_m)) < LEAD_GATE_M:
             w = NEAR_WEIGHT if s.view == "down" else FAR_WEIGHT
             lead.north_m += w * (s.north_m - lead.north_m)
             lead.east_m += w * (s.east_m - lead.east_m)
             lead.missed = 0
         else:
             lead.missed += 1
-        close = _dist(north_m, east_m, lead.north_m, lead.east_m) < LEAD_OVERHEAD_M
+        close = math.dist((north_m, east_m), (lead.north_m, lead.east_m)) < LEAD_OVERHEAD_M
         lead.overhead = lead.overhead + 1 if close else 0
         if lead.missed >= LEAD_PATIENCE_STEPS:
             return self._drop(f"not seen for {lead.missed} answers")
@@ -87,16 +87,16 @@ class LeadTracker:
     def _usable(self, s: Sighting, north_m: float, east_m: float) -> bool:
         if not (s.prob >= SIGHT_PROB and math.isfinite(s.north_m) and math.isfinite(s.east_m)):
             return False
-        if _dist(s.north_m, s.east_m, north_m, east_m) > SIGHT_MAX_RANGE_M:
+        if math.dist((s.north_m, s.east_m), (north_m, east_m)) > SIGHT_MAX_RANGE_M:
             return False
-        return all(_dist(s.north_m, s.east_m, n, e) >= REJECTED_M for n, e in self.rejected)
+        return all(math.dist((s.north_m, s.east_m), (n, e)) >= REJECTED_M for n, e in self.rejected)
 
     def _confirm(self, s: Sighting | None) -> str | None:
         c = self._candidate
         if s is None:
             self._candidate, self._agreeing = None, 0
             return None
-        if c is not None and _dist(s.north_m, s.east_m, c.north_m, c.east_m) < LEAD_GATE_M:
+        if c is not None and math.dist((s.north_m, s.east_m), (c.north_m, c.east_m)) < LEAD_GATE_M:
             self._agreeing += 1
             s = Sighting((c.north_m + s.north_m) / 2, (c.east_m + s.east_m) / 2, s.prob, s.view)
         else:
@@ -114,7 +114,3 @@ class LeadTracker:
         self.rejected.append((n, e))
         self.lead = None
         return f"sighting at ({n:.0f}, {e:.0f}) m dropped: {why}; back to the search pattern"
-
-
-def _dist(n1: float, e1: float, n2: float, e2: float) -> float:
-    return math.hypot(n1 - n2, e1 - e2)

@@ -86,16 +86,15 @@ def test_a_compass_word_gives_a_sweep_along_its_bearing() -> None:
 
 
 class Spotter(PriorFollower):
-    """A PriorFollower whose target mask 'sees' a fixed ground spot (west of the pattern's first legs)
-    from step `from_step` on; after `until_step` it sees nothing."""
+    """A PriorFollower whose target mask 'sees' a fixed ground spot from step `from_step` on."""
 
-    def __init__(self, spot: tuple[float, float], from_step: int, until_step: int) -> None:
+    def __init__(self, spot: tuple[float, float], from_step: int) -> None:
         super().__init__(needs_prior=True)
-        self.spot, self.from_step, self.until_step = spot, from_step, until_step
+        self.spot, self.from_step = spot, from_step
 
     def predict(self, obs: Observation) -> PolicyResult:
         result = super().predict(obs)
-        if self.from_step <= obs.step < self.until_step:
+        if obs.step >= self.from_step:
             result.sighting = Sighting(self.spot[0], self.spot[1], 0.8, "front")
         return result
 
@@ -103,7 +102,7 @@ class Spotter(PriorFollower):
 def test_a_search_breaks_off_for_what_the_policy_sees_and_drops_it_if_the_policy_never_stops(
         tmp_path: Path) -> None:
     spot = (20.0, -60.0)  # 63 m out, nowhere near the expanding square's first point (40, 0)
-    policy = Spotter(spot, from_step=12, until_step=10_000)
+    policy = Spotter(spot, from_step=12)
     log = FlightLog.open(tmp_path, "lead")
     try:
         _fly(policy, MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=80)), log)
@@ -125,7 +124,7 @@ def test_a_search_breaks_off_for_what_the_policy_sees_and_drops_it_if_the_policy
 
 
 def test_an_operator_area_is_never_replaced_by_a_sighting(tmp_path: Path) -> None:
-    policy = Spotter((20.0, -60.0), from_step=0, until_step=10_000)
+    policy = Spotter((20.0, -60.0), from_step=0)
     rough = RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)
     log = FlightLog.open(tmp_path, "area")
     try:
