@@ -284,6 +284,7 @@ class TrainArgs:
     grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     colour_lexicon: bool = False  # add the colour lexicon's RGB to the instruction tokens (added to --init too)
+    size_lexicon: bool = False  # add the size lexicon's log size of the named noun to the instruction tokens (too)
     colour_synonyms: float = 0.0  # share of instructions whose colour is renamed by a look-alike lexicon name
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
@@ -333,6 +334,8 @@ def train(args: TrainArgs) -> Path:
             changes["film"] = True
         if args.colour_lexicon:
             changes["colour_lexicon"] = True
+        if args.size_lexicon:
+            changes["size_lexicon"] = True
         if args.target_mask > 0:
             changes["target_mask_weight"] = args.target_mask
         if args.grid_mask > 0:
@@ -500,6 +503,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--colour-lexicon", action="store_true",
                    help="add the named colour's RGB from a colour lexicon (CSS4) to the instruction tokens "
                         "(new, or added to --init; tiny backbone)")
+    p.add_argument("--size-lexicon", action="store_true",
+                   help="add the named noun's typical size from a general size lexicon to the instruction tokens "
+                        "(new, or added to --init; tiny backbone)")
     p.add_argument("--colour-synonyms", type=float, default=0.0,
                    help="share of instructions whose colour word is renamed by a lexicon name of the same look "
                         "(needs --colour-lexicon)")
@@ -562,7 +568,7 @@ def main(argv: list[str]) -> int:
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
-                     colour_lexicon=a.colour_lexicon, colour_synonyms=a.colour_synonyms,
+                     colour_lexicon=a.colour_lexicon, size_lexicon=a.size_lexicon, colour_synonyms=a.colour_synonyms,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,

@@ -382,6 +382,18 @@ def test_colour_synonyms_rename_colours_to_look_alikes_and_the_lexicon_is_added_
         main(["--data", str(dataset), "--out", str(tmp_path / "s"), "--colour-synonyms", "0.3"])
 
 
+def test_the_size_lexicon_is_added_to_an_init_and_learns_off_its_zero_init(dataset: Path, tmp_path: Path) -> None:
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    tuned = tmp_path / "tuned"
+    train(TrainArgs(dataset, tuned, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1, init=base,
+                    size_lexicon=True, new_lr=1e-2))
+    before, after = load_file(str(base / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
+    assert load_checkpoint(tuned).config.size_lexicon and not load_checkpoint(base).config.size_lexicon
+    assert sorted(set(after) - set(before)) == ["backbone.size_lexicon.bias", "backbone.size_lexicon.weight"]
+    assert np.abs(after["backbone.size_lexicon.weight"]).max() > 1e-3
+
+
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
                     resume=resume, threads=1, stop_after=stop_after))

@@ -194,6 +194,13 @@ class TinyBackbone(nn.Module):
             self.lexicon = nn.Linear(FEATURE_DIM, h)
             nn.init.zeros_(self.lexicon.weight)
             nn.init.zeros_(self.lexicon.bias)
+        self.size_lexicon: nn.Linear | None = None
+        if config.size_lexicon:
+            from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_DIM
+
+            self.size_lexicon = nn.Linear(SIZE_DIM, h)  # zero-initialised, as the colour lexicon
+            nn.init.zeros_(self.size_lexicon.weight)
+            nn.init.zeros_(self.size_lexicon.bias)
         self.type_embed = nn.Parameter(torch.zeros(3, h))  # text / visual / query
         nn.init.normal_(self.type_embed, std=0.02)
         self.vis_pos = nn.Parameter(torch.randn(config.n_vision_tokens, h) * 0.02)
@@ -222,6 +229,11 @@ class TinyBackbone(nn.Module):
 
             colour = torch.from_numpy(colour_features(instructions)).to(dev, dtype)
             tokens = tokens + self.lexicon(colour)[:, None, :]
+        if self.size_lexicon is not None:
+            from flightapp.freqnav.size_lexicon import size_features
+
+            size = torch.from_numpy(size_features(instructions)).to(dev, dtype)
+            tokens = tokens + self.size_lexicon(size)[:, None, :]
         return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype))
 
     def forward_sequence(self, visual: Tensor, text: TextFeatures, queries: Tensor) -> Tensor:

@@ -51,6 +51,9 @@ class FreqNavConfig:
     # Not in the preprint: add a learned projection of the named colour's RGB from a general colour
     # lexicon (flightapp/freqnav/lexicon.py) to every instruction token; tiny backbone only
     colour_lexicon: bool = False
+    # Not in the preprint: the same for the named noun's typical size from a general size lexicon
+    # (flightapp/freqnav/size_lexicon.py); tiny backbone only
+    size_lexicon: bool = False
 
     # Qwen2.5-VL backbone
     qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
@@ -135,6 +138,8 @@ class FreqNavConfig:
             raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
         if self.colour_lexicon and self.backbone != "tiny":
             raise ValueError("colour_lexicon is for the tiny backbone (a pretrained VLM knows its colours)")
+        if self.size_lexicon and self.backbone != "tiny":
+            raise ValueError("size_lexicon is for the tiny backbone (a pretrained VLM knows what things look like)")
 
     # derived shapes -------------------------------------------------------------------------
     @property

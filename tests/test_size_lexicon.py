@@ -1,0 +1,56 @@
+"""The size lexicon (flightapp/freqnav/size_lexicon.py) and the tiny backbone's use of it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from flightapp.freqnav.config import tiny
+from flightapp.freqnav.model import FreqNavModel
+from flightapp.freqnav.size_lexicon import SIZES_M, size_features, size_word
+from sim.scenario import _DIRECTION_TEMPLATES, _TEMPLATES, make_instruction
+from sim.world import ALL_CATEGORY_SIZES
+
+
+def test_every_world_category_is_sized_and_no_template_word_is() -> None:
+    assert set(ALL_CATEGORY_SIZES) <= set(SIZES_M)  # held-out boat and bicycle too: general knowledge
+    for template in (*_TEMPLATES, *_DIRECTION_TEMPLATES):
+        assert size_word(template.format(colour="red", category="thing", direction="north")) is None
+    rng = np.random.default_rng(0)
+    for category in ALL_CATEGORY_SIZES:
+        assert size_word(make_instruction("blue", category, rng, direction="west")) == category
+    assert all(length >= width > 0 and height > 0 for length, width, height in SIZES_M.values())
+
+
+def test_size_features_are_log_sizes_with_a_flag_and_plurals_count() -> None:
+    f = size_features(["land on the red trucks", "land on the blue bicycle", "fly north and land"])
+    assert f.shape == (3, 4) and f.dtype == np.float32
+    assert f[0, 3] == f[1, 3] == 1.0 and not f[2].any()
+    # a bus is longer than a bicycle by the ratio of their lexicon lengths, in log units
+    bus, bike = size_features(["the bus", "the bicycle"])
+    assert math.isclose(bus[0] - bike[0], math.log(SIZES_M["bus"][0] / SIZES_M["bicycle"][0]), rel_tol=1e-5)
+
+
+def test_the_size_lexicon_adds_its_projection_to_every_instruction_token_and_starts_as_the_identity() -> None:
+    torch.manual_seed(0)
+    plain = FreqNavModel(tiny()).eval()
+    sized = FreqNavModel(tiny(size_lexicon=True)).eval()
+    sized.load_state_dict(plain.state_dict(), strict=False)  # only the lexicon's own weights are new
+    texts = ["land on the orange boat", "land on the silver bicycle"]
+    with torch.no_grad():
+        a, b = plain.backbone.encode_text(texts), sized.backbone.encode_text(texts)
+        assert torch.equal(a.tokens, b.tokens)  # zero-initialised: a trained checkpoint keeps its behaviour
+        torch.nn.init.normal_(sized.backbone.size_lexicon.weight)
+        torch.nn.init.normal_(sized.backbone.size_lexicon.bias)
+        c = sized.backbone.encode_text(texts)
+        expected = sized.backbone.size_lexicon(torch.from_numpy(size_features(texts)))[:, None, :]
+        assert torch.allclose(c.tokens - a.tokens, expected.expand_as(a.tokens), atol=1e-5)
+        assert not torch.allclose(expected[0], expected[1])  # a boat and a bicycle differ
+
+
+def test_the_size_lexicon_is_refused_for_a_pretrained_backbone() -> None:
+    with pytest.raises(ValueError, match="size_lexicon"):
+        tiny(backbone="qwen2.5-vl", size_lexicon=True)
