@@ -120,7 +120,6 @@ class Timeouts:
 @dataclass(frozen=True)
 class Thresholds:
     stop_threshold: float = 0.5
-    stop_steps_to_land: int = 1
     grounding_steps_to_reach: int = 2
     lost_steps_to_search: int = 3
     takeoff_altitude_tolerance_m: float = 1.0
@@ -130,7 +129,7 @@ class Thresholds:
             raise MissionSpecError(
                 f"thresholds.stop_threshold must be in [0, 1), got {self.stop_threshold!r}"
             )
-        for name in ("stop_steps_to_land", "grounding_steps_to_reach", "lost_steps_to_search"):
+        for name in ("grounding_steps_to_reach", "lost_steps_to_search"):
             if getattr(self, name) < 1:
                 raise MissionSpecError(f"thresholds.{name} must be >= 1, got {getattr(self, name)!r}")
         if not self.takeoff_altitude_tolerance_m >= 0:
@@ -162,7 +161,6 @@ class MissionSpec:
         t, th = self.timeouts, self.thresholds
         return StateMachineConfig(
             stop_threshold=th.stop_threshold,
-            stop_steps_to_land=th.stop_steps_to_land,
             grounding_steps_to_reach=th.grounding_steps_to_reach,
             lost_steps_to_search=th.lost_steps_to_search,
             policy_yield_s=t.policy_yield_s,

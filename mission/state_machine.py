@@ -75,8 +75,7 @@ class AbortAction(enum.Enum):
 
 @dataclass(frozen=True)
 class StateMachineConfig:
-    stop_threshold: float = 0.5  # stop_prob strictly above this lands (in REACH only) ...
-    stop_steps_to_land: int = 1  # ... on this many consecutive answers
+    stop_threshold: float = 0.5  # stop_prob strictly above this lands (in REACH only)
     grounding_steps_to_reach: int = 2  # consecutive grounded answers to enter REACH
     lost_steps_to_search: int = 3  # consecutive ungrounded answers in REACH to fall back to SEARCH
     policy_yield_s: float = 5.0  # no policy answer for longer than this -> TAKEOVER
@@ -95,7 +94,7 @@ class StateMachineConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.stop_threshold < 1.0:
             raise ValueError(f"stop_threshold must be in [0, 1), got {self.stop_threshold!r}")
-        for name in ("grounding_steps_to_reach", "lost_steps_to_search", "stop_steps_to_land", "max_steps"):
+        for name in ("grounding_steps_to_reach", "lost_steps_to_search", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         for name in ("policy_yield_s", "max_duration_s", "takeoff_altitude_m", "takeoff_timeout_s"):
@@ -195,7 +194,6 @@ class _Sub:
     hover_pending: bool = False  # TAKEOVER: send one hover before going quiet
     grounded_streak: int = 0
     lost_streak: int = 0
-    stop_streak: int = 0
 
 
 @dataclass
@@ -344,12 +342,10 @@ class MissionStateMachine:
                 if sub.grounded_streak >= cfg.grounding_steps_to_reach:
                     self._enter(Phase.REACH, f"target grounded for {sub.grounded_streak} steps")
             else:
-                sub.stop_streak = sub.stop_streak + 1 if p.stop_prob > cfg.stop_threshold else 0
-                if sub.stop_streak >= cfg.stop_steps_to_land:
+                if p.stop_prob > cfg.stop_threshold:
                     self._policy_stopped = True
                     self._land_reason = "policy stop"
-                    streak = f" for {sub.stop_streak} answers" if cfg.stop_steps_to_land > 1 else ""
-                    self._enter(Phase.LAND, f"stop p={p.stop_prob:.2f} > {cfg.stop_threshold:.2f}{streak}")
+                    self._enter(Phase.LAND, f"stop p={p.stop_prob:.2f} > {cfg.stop_threshold:.2f}")
                     return
                 sub.lost_streak = 0 if p.grounded else sub.lost_streak + 1
                 if sub.lost_streak >= cfg.lost_steps_to_search:

@@ -146,19 +146,6 @@ def test_stop_in_reach_lands_then_touchdown_is_success_candidate():
     assert drv(TOUCHDOWN, operator=OperatorEvents(takeover=True)).phase is Phase.LANDED
 
 
-def test_stop_steps_to_land_needs_consecutive_stop_answers():
-    drv = Driver(replace(CFG, stop_steps_to_land=3))
-    drv.to_reach()
-    for _ in range(2):
-        assert drv(policy=pol(stop=0.9, grounded=True)).phase is Phase.REACH
-    assert drv(policy=pol(stop=0.2, grounded=True)).phase is Phase.REACH  # streak broken
-    assert drv(policy=None).phase is Phase.REACH  # a missed deadline does not count
-    for _ in range(2):
-        assert drv(policy=pol(stop=0.9, grounded=True)).phase is Phase.REACH
-    d = drv(policy=pol(stop=0.7, grounded=True))
-    assert d.phase is Phase.LAND and d.transitions[0].reason == "stop p=0.70 > 0.50 for 3 answers"
-
-
 def test_losing_grounding_returns_to_search():
     drv = Driver()
     drv.to_reach()
