@@ -284,6 +284,7 @@ class TrainArgs:
     grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     colour_lexicon: bool = False  # add the colour lexicon's RGB to the instruction tokens (added to --init too)
+    size_altitude: bool = False  # the size lexicon's projection also reads log altitude (config.size_altitude)
     size_lexicon: bool = False  # add the size lexicon's log size of the named noun to the instruction tokens (too)
     colour_synonyms: float = 0.0  # share of instructions whose colour is renamed by a look-alike lexicon name
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
@@ -336,6 +337,8 @@ def train(args: TrainArgs) -> Path:
             changes["colour_lexicon"] = True
         if args.size_lexicon:
             changes["size_lexicon"] = True
+        if args.size_altitude:
+            changes["size_altitude"] = True
         if args.target_mask > 0:
             changes["target_mask_weight"] = args.target_mask
         if args.grid_mask > 0:
@@ -506,6 +509,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--size-lexicon", action="store_true",
                    help="add the named noun's typical size from a general size lexicon to the instruction tokens "
                         "(new, or added to --init; tiny backbone)")
+    p.add_argument("--size-altitude", action="store_true",
+                   help="the size lexicon's projection also reads log altitude, so the named size can be "
+                        "put into pixels (needs --size-lexicon; new, not added to an --init that has the lexicon)")
     p.add_argument("--colour-synonyms", type=float, default=0.0,
                    help="share of instructions whose colour word is renamed by a lexicon name of the same look "
                         "(needs --colour-lexicon)")
@@ -560,6 +566,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--route-info must be in [0, 10]")
     if not 0 <= a.colour_synonyms <= 1:
         raise UserError("--colour-synonyms must be in [0, 1]")
+    if a.size_altitude and not a.size_lexicon:
+        raise UserError("--size-altitude scales the size lexicon: add --size-lexicon")
     if a.colour_synonyms > 0 and not a.colour_lexicon:
         raise UserError("--colour-synonyms renames colours the model can then only read from --colour-lexicon")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
@@ -568,7 +576,8 @@ def main(argv: list[str]) -> int:
                      a.stage2_steps, a.batch_size, a.lr, a.weight_decay, a.seed, a.save_every, a.resume,
                      a.threads, a.stop_after, Path(a.init) if a.init else None, a.stop_radius, a.negatives,
                      film=a.film, target_mask=a.target_mask, grounded_source=a.grounded_source, new_lr=a.new_lr,
-                     colour_lexicon=a.colour_lexicon, size_lexicon=a.size_lexicon, colour_synonyms=a.colour_synonyms,
+                     colour_lexicon=a.colour_lexicon, size_lexicon=a.size_lexicon,
+                     size_altitude=a.size_altitude, colour_synonyms=a.colour_synonyms,
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,

@@ -54,3 +54,34 @@ def test_the_size_lexicon_adds_its_projection_to_every_instruction_token_and_sta
 def test_the_size_lexicon_is_refused_for_a_pretrained_backbone() -> None:
     with pytest.raises(ValueError, match="size_lexicon"):
         tiny(backbone="qwen2.5-vl", size_lexicon=True)
+
+
+def test_with_altitude_a_linear_map_of_the_features_gives_the_size_in_pixels() -> None:
+    texts = ["land on the red bus", "land on the red car", "land on the red bus"]
+    altitude = np.array([20.0, 20.0, 10.0])
+    f = size_features(texts, altitude)
+    assert f.shape == (3, 5) and np.allclose(f[:, :4], size_features(texts))
+    assert np.allclose(f[:, 4], np.log(altitude / 20.0))
+    # log length in pixels = log length - log altitude + const: one fixed linear map of the row
+    w = np.array([1.0, 0.0, 0.0, 0.0, -1.0])
+    px = np.exp(f @ w)
+    assert math.isclose(px[2] / px[0], 2.0, rel_tol=1e-5)  # the bus from half the height: twice as long
+    assert math.isclose(px[0] / px[1], SIZES_M["bus"][0] / SIZES_M["car"][0], rel_tol=1e-5)
+
+
+def test_the_altitude_column_reaches_the_tokens_and_the_state_is_required() -> None:
+    torch.manual_seed(0)
+    model = FreqNavModel(tiny(size_lexicon=True, size_altitude=True)).eval()
+    with torch.no_grad():
+        torch.nn.init.normal_(model.backbone.size_lexicon.weight)
+    texts = ["land on the orange boat"] * 2
+    state = torch.zeros(2, 6)
+    state[:, 0] = torch.tensor([10.0, 20.0]) / 30.0  # state_vector's altitude scale
+    with torch.no_grad():
+        tokens = model.backbone.encode_text(texts, state).tokens
+        expected = model.backbone.size_lexicon.weight[:, 4] * math.log(2.0)
+        assert torch.allclose(tokens[1, 0] - tokens[0, 0], expected, atol=1e-5)
+        with pytest.raises(ValueError, match="needs the UAV state"):
+            model.backbone.encode_text(texts)
+    with pytest.raises(ValueError, match="needs size_lexicon"):
+        tiny(size_altitude=True)

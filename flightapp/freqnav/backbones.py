@@ -43,7 +43,8 @@ class Backbone(Protocol):
         ``text`` conditions the vision features where the backbone supports it (tiny with ``film``).
         """
 
-    def encode_text(self, instructions: list[str]) -> TextFeatures: ...
+    def encode_text(self, instructions: list[str], state: Tensor | None = None) -> TextFeatures:
+        """Instruction tokens; ``state`` (B, state_dim) is read where the config asks (tiny's size_altitude)."""
 
     def forward_sequence(self, visual: Tensor, text: TextFeatures, queries: Tensor) -> Tensor:
         """-> (B, n_queries, H) final hidden states of the queries."""
@@ -198,7 +199,7 @@ class TinyBackbone(nn.Module):
         if config.size_lexicon:
             from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_DIM
 
-            self.size_lexicon = nn.Linear(SIZE_DIM, h)  # zero-initialised, as the colour lexicon
+            self.size_lexicon = nn.Linear(SIZE_DIM + config.size_altitude, h)  # zero-init, as the colour lexicon
             nn.init.zeros_(self.size_lexicon.weight)
             nn.init.zeros_(self.size_lexicon.bias)
         self.type_embed = nn.Parameter(torch.zeros(3, h))  # text / visual / query
@@ -213,7 +214,7 @@ class TinyBackbone(nn.Module):
     def encode_vision(self, stacked: Tensor, text: TextFeatures | None = None) -> tuple[Tensor, Tensor]:
         return self.vision(stacked, text)
 
-    def encode_text(self, instructions: list[str]) -> TextFeatures:
+    def encode_text(self, instructions: list[str], state: Tensor | None = None) -> TextFeatures:
         dev = self.text_proj.weight.device
         enc = [minilm_encode(s, self.config.text_max_tokens) for s in instructions]
         n = max(t.shape[0] for t, _ in enc)
@@ -232,7 +233,14 @@ class TinyBackbone(nn.Module):
         if self.size_lexicon is not None:
             from flightapp.freqnav.size_lexicon import size_features
 
-            size = torch.from_numpy(size_features(instructions)).to(dev, dtype)
+            altitude = None
+            if self.config.size_altitude:
+                if state is None:
+                    raise ValueError("size_altitude needs the UAV state (its altitude) to encode the instruction")
+                from flightapp.policy import STATE_ALTITUDE_SCALE_M
+
+                altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
+            size = torch.from_numpy(size_features(instructions, altitude)).to(dev, dtype)
             tokens = tokens + self.size_lexicon(size)[:, None, :]
         return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype))
 
@@ -366,7 +374,7 @@ class QwenVLBackbone(nn.Module):
             self._ids_cache[s] = (enc(self._template.format(s)) + [self._vs], enc(s) or [self._pad])
         return self._ids_cache[s]
 
-    def encode_text(self, instructions: list[str]) -> TextFeatures:
+    def encode_text(self, instructions: list[str], state: Tensor | None = None) -> TextFeatures:
         emb = self._lm.embed_tokens
         dev = emb.weight.device
         pairs = [self._ids(s) for s in instructions]

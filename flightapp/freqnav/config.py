@@ -54,6 +54,9 @@ class FreqNavConfig:
     # Not in the preprint: the same for the named noun's typical size from a general size lexicon
     # (flightapp/freqnav/size_lexicon.py); tiny backbone only
     size_lexicon: bool = False
+    # ... and that projection also reads log altitude (state[0]), so the named size can be put into
+    # pixels: a plain box's metres-per-pixel scale with altitude, which nothing else in the backbone sees
+    size_altitude: bool = False
 
     # Qwen2.5-VL backbone
     qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
@@ -140,6 +143,8 @@ class FreqNavConfig:
             raise ValueError("colour_lexicon is for the tiny backbone (a pretrained VLM knows its colours)")
         if self.size_lexicon and self.backbone != "tiny":
             raise ValueError("size_lexicon is for the tiny backbone (a pretrained VLM knows what things look like)")
+        if self.size_altitude and not self.size_lexicon:
+            raise ValueError("size_altitude scales the size lexicon: it needs size_lexicon")
 
     # derived shapes -------------------------------------------------------------------------
     @property

@@ -121,7 +121,7 @@ class FreqNavModel(nn.Module):
     def perceive(self, batch: Mapping[str, Any], stochastic: bool | None = None) -> Perception:
         """Vision -> router -> sequence -> query states and the grounding heads."""
         stacked = stack_views(batch["front"], batch["down"])
-        text = self.backbone.encode_text(batch["instruction"])
+        text = self.backbone.encode_text(batch["instruction"], batch.get("state"))
         front, down = self.backbone.encode_vision(stacked, text)
         routed = self.router(front, down, text.pooled, stochastic=stochastic)
         queries = self.grounding.embeddings(stacked.shape[0])

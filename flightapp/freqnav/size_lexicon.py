@@ -65,6 +65,7 @@ SIZES_M: dict[str, tuple[float, float, float]] = {
 # log sizes are centred here (a mid-sized thing) so the features are of order 1
 _CENTRE_M = (4.0, 2.0, 2.0)
 FEATURE_DIM = 4  # log length, width, height about _CENTRE_M, and a "a sized noun was named" flag
+MIN_ALTITUDE_M = 1.0  # on the ground the log would run away; nothing is measured from there
 _WORD = re.compile(r"[a-z]+")
 
 
@@ -78,12 +79,16 @@ def size_word(instruction: str) -> str | None:
     return None
 
 
-def size_features(instructions: list[str]) -> np.ndarray:
-    """(B, FEATURE_DIM) float32: each instruction's named noun as log(size / centre) and a flag (zeros: none)."""
-    out = np.zeros((len(instructions), FEATURE_DIM), np.float32)
+def size_features(instructions: list[str], altitude_m: np.ndarray | None = None) -> np.ndarray:
+    """(B, FEATURE_DIM) float32: each instruction's named noun as log(size / centre) and a flag (zeros: none);
+    with ``altitude_m`` (B,) one more column, log(altitude / 20 m), so that a linear map of the row can
+    give the noun's expected log size in pixels (log size - log altitude + log focal length)."""
+    out = np.zeros((len(instructions), FEATURE_DIM + (altitude_m is not None)), np.float32)
     for i, text in enumerate(instructions):
         word = size_word(text)
         if word is not None:
             out[i, :3] = [math.log(s / c) for s, c in zip(SIZES_M[word], _CENTRE_M)]
             out[i, 3] = 1.0
+    if altitude_m is not None:
+        out[:, FEATURE_DIM] = np.log(np.maximum(np.asarray(altitude_m, np.float64), MIN_ALTITUDE_M) / 20.0)
     return out
