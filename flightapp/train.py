@@ -296,6 +296,14 @@ class TrainArgs:
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
 
 
+def _init_config(init: Path) -> dict[str, Any]:
+    """--init's config.json as written (an unreadable one is load_checkpoint's to report)."""
+    try:
+        return json.loads((init / "config.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def _dist():  # type: ignore[no-untyped-def]
     """(rank, world_size, is_distributed) from torchrun's environment."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -352,6 +360,10 @@ def train(args: TrainArgs) -> Path:
         if args.init is not None:
             from safetensors import safe_open
 
+            init_config = _init_config(args.init)
+            if args.size_altitude and init_config.get("size_lexicon") and not init_config.get("size_altitude"):
+                raise UserError(f"--size-altitude widens the size lexicon {args.init} already has: "
+                                "start from a checkpoint without it")
             model = load_checkpoint(args.init, config_changes=changes or None)
             with safe_open(str(args.init / "model.safetensors"), framework="pt") as f:
                 new_names = set(model.state_dict()) - set(f.keys()) - model.extra_weight_exclusions()

@@ -392,6 +392,14 @@ def test_the_size_lexicon_is_added_to_an_init_and_learns_off_its_zero_init(datas
     assert load_checkpoint(tuned).config.size_lexicon and not load_checkpoint(base).config.size_lexicon
     assert sorted(set(after) - set(before)) == ["backbone.size_lexicon.bias", "backbone.size_lexicon.weight"]
     assert np.abs(after["backbone.size_lexicon.weight"]).max() > 1e-3
+    from flightapp.errors import UserError
+    with pytest.raises(UserError, match="widens the size lexicon"):  # its projection would change shape
+        train(TrainArgs(dataset, tmp_path / "alt", stage1_steps=1, stage2_steps=0, batch_size=4, threads=1,
+                        init=tuned, size_lexicon=True, size_altitude=True))
+    altitude = tmp_path / "altitude"
+    train(TrainArgs(dataset, altitude, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1, init=base,
+                    size_lexicon=True, size_altitude=True))
+    assert load_file(str(altitude / "model.safetensors"))["backbone.size_lexicon.weight"].shape == (128, 5)
 
 
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
