@@ -41,8 +41,8 @@ class Observation:
         fwd, right = c * v[0] + s * v[1], -s * v[0] + c * v[1]
         eta = self.prior.eta_rad if self.prior is not None else 0.0
         dist = self.prior.distance_m if self.prior is not None and self.prior.distance_m is not None else -1.0
-        return np.array([self.altitude_m / STATE_ALTITUDE_SCALE_M, fwd / 5.0, right / 5.0, v[2] / 2.0, eta / np.pi, dist / 400.0],
-                        dtype=np.float32)
+        return np.array([self.altitude_m / STATE_ALTITUDE_SCALE_M, fwd / 5.0, right / 5.0, v[2] / 2.0,
+                         eta / np.pi, dist / 400.0], dtype=np.float32)
 
 
 @dataclass

@@ -284,8 +284,8 @@ class TrainArgs:
     grid_mask_queries: bool = False  # feed the grid mask head's logits into the grounding queries (config)
     film: bool = False  # FiLM-condition the tiny vision encoder on the instruction (added to --init too)
     colour_lexicon: bool = False  # add the colour lexicon's RGB to the instruction tokens (added to --init too)
-    size_altitude: bool = False  # the size lexicon's projection also reads log altitude (config.size_altitude)
-    size_lexicon: bool = False  # add the size lexicon's log size of the named noun to the instruction tokens (too)
+    size_altitude: bool = False  # the size lexicon's projection also reads log altitude (config)
+    size_lexicon: bool = False  # add the named noun's log size to the text tokens (added to --init too)
     colour_synonyms: float = 0.0  # share of instructions whose colour is renamed by a look-alike lexicon name
     target_mask: float = 0.0  # > 0: add the target-mask head with this loss weight (grounding.py)
     grounded_source: str | None = None  # set config.grounded_source ("head" | "heatmap" | "mask")
@@ -361,7 +361,8 @@ def train(args: TrainArgs) -> Path:
             from safetensors import safe_open
 
             init_config = _init_config(args.init)
-            if args.size_altitude and init_config.get("size_lexicon") and not init_config.get("size_altitude"):
+            narrower = init_config.get("size_lexicon") and not init_config.get("size_altitude")
+            if args.size_altitude and narrower:
                 raise UserError(f"--size-altitude widens the size lexicon {args.init} already has: "
                                 "start from a checkpoint without it")
             model = load_checkpoint(args.init, config_changes=changes or None)
@@ -519,11 +520,11 @@ def main(argv: list[str]) -> int:
                    help="add the named colour's RGB from a colour lexicon (CSS4) to the instruction tokens "
                         "(new, or added to --init; tiny backbone)")
     p.add_argument("--size-lexicon", action="store_true",
-                   help="add the named noun's typical size from a general size lexicon to the instruction tokens "
-                        "(new, or added to --init; tiny backbone)")
+                   help="add the named noun's typical size from a general size lexicon to the instruction "
+                        "tokens (new, or added to --init; tiny backbone)")
     p.add_argument("--size-altitude", action="store_true",
                    help="the size lexicon's projection also reads log altitude, so the named size can be "
-                        "put into pixels (needs --size-lexicon; new, not added to an --init that has the lexicon)")
+                        "put into pixels (needs --size-lexicon; not added to an --init that has the lexicon)")
     p.add_argument("--colour-synonyms", type=float, default=0.0,
                    help="share of instructions whose colour word is renamed by a lexicon name of the same look "
                         "(needs --colour-lexicon)")

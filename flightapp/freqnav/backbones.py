@@ -44,7 +44,7 @@ class Backbone(Protocol):
         """
 
     def encode_text(self, instructions: list[str], state: Tensor | None = None) -> TextFeatures:
-        """Instruction tokens; ``state`` (B, state_dim) is read where the config asks (tiny's size_altitude)."""
+        """Instruction tokens; ``state`` (B, state_dim) is read where the config asks (size_altitude)."""
 
     def forward_sequence(self, visual: Tensor, text: TextFeatures, queries: Tensor) -> Tensor:
         """-> (B, n_queries, H) final hidden states of the queries."""
@@ -199,7 +199,8 @@ class TinyBackbone(nn.Module):
         if config.size_lexicon:
             from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_DIM
 
-            self.size_lexicon = nn.Linear(SIZE_DIM + config.size_altitude, h)  # zero-init, as the colour lexicon
+            # zero-initialised, as the colour lexicon
+            self.size_lexicon = nn.Linear(SIZE_DIM + config.size_altitude, h)
             nn.init.zeros_(self.size_lexicon.weight)
             nn.init.zeros_(self.size_lexicon.bias)
         self.type_embed = nn.Parameter(torch.zeros(3, h))  # text / visual / query
@@ -236,7 +237,7 @@ class TinyBackbone(nn.Module):
             altitude = None
             if self.config.size_altitude:
                 if state is None:
-                    raise ValueError("size_altitude needs the UAV state (its altitude) to encode the instruction")
+                    raise ValueError("size_altitude needs the UAV state (its altitude) to encode the text")
                 from flightapp.policy import STATE_ALTITUDE_SCALE_M
 
                 altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M

@@ -142,7 +142,7 @@ class FreqNavConfig:
         if self.colour_lexicon and self.backbone != "tiny":
             raise ValueError("colour_lexicon is for the tiny backbone (a pretrained VLM knows its colours)")
         if self.size_lexicon and self.backbone != "tiny":
-            raise ValueError("size_lexicon is for the tiny backbone (a pretrained VLM knows what things look like)")
+            raise ValueError("size_lexicon is for the tiny backbone (a pretrained VLM knows sizes)")
         if self.size_altitude and not self.size_lexicon:
             raise ValueError("size_altitude scales the size lexicon: it needs size_lexicon")
 
