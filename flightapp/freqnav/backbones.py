@@ -19,6 +19,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from flightapp.freqnav.config import GRID, FreqNavConfig
+from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_FEATURE_DIM
+from flightapp.freqnav.size_lexicon import size_features
+from flightapp.policy import STATE_ALTITUDE_SCALE_M
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -175,6 +178,14 @@ class TinyVisionEncoder(nn.Module):
         return f[:b], f[b:]
 
 
+def _zero_linear(n_in: int, n_out: int) -> nn.Linear:
+    """A linear map starting at zero: added to a trained checkpoint it changes nothing until it learns."""
+    layer = nn.Linear(n_in, n_out)
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 class TinyBackbone(nn.Module):
     """CPU backbone: TinyVisionEncoder + frozen MiniLM text + a small pre-norm transformer encoder."""
 
@@ -191,18 +202,10 @@ class TinyBackbone(nn.Module):
             # imported here: the lexicon loads matplotlib (0.3 s), which no shipped checkpoint needs
             from flightapp.freqnav.lexicon import FEATURE_DIM
 
-            # zero-initialised: added to a trained checkpoint it changes nothing until it has learnt
-            self.lexicon = nn.Linear(FEATURE_DIM, h)
-            nn.init.zeros_(self.lexicon.weight)
-            nn.init.zeros_(self.lexicon.bias)
+            self.lexicon = _zero_linear(FEATURE_DIM, h)
         self.size_lexicon: nn.Linear | None = None
         if config.size_lexicon:
-            from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_DIM
-
-            # zero-initialised, as the colour lexicon
-            self.size_lexicon = nn.Linear(SIZE_DIM + config.size_altitude, h)
-            nn.init.zeros_(self.size_lexicon.weight)
-            nn.init.zeros_(self.size_lexicon.bias)
+            self.size_lexicon = _zero_linear(SIZE_FEATURE_DIM + config.size_altitude, h)
         self.type_embed = nn.Parameter(torch.zeros(3, h))  # text / visual / query
         nn.init.normal_(self.type_embed, std=0.02)
         self.vis_pos = nn.Parameter(torch.randn(config.n_vision_tokens, h) * 0.02)
@@ -232,14 +235,10 @@ class TinyBackbone(nn.Module):
             colour = torch.from_numpy(colour_features(instructions)).to(dev, dtype)
             tokens = tokens + self.lexicon(colour)[:, None, :]
         if self.size_lexicon is not None:
-            from flightapp.freqnav.size_lexicon import size_features
-
             altitude = None
             if self.config.size_altitude:
                 if state is None:
                     raise ValueError("size_altitude needs the UAV state (its altitude) to encode the text")
-                from flightapp.policy import STATE_ALTITUDE_SCALE_M
-
                 altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
             size = torch.from_numpy(size_features(instructions, altitude)).to(dev, dtype)
             tokens = tokens + self.size_lexicon(size)[:, None, :]
