@@ -39,6 +39,7 @@ class EpisodeSpec:
     max_steps: int
     checkpoint: str | None
     prior: str = "benchmark"  # PRIOR_MODES
+    stop_threshold: float = 0.5  # a mission file's thresholds.stop_threshold
 
 
 def episode_scenario(split: str, index: int):  # type: ignore[no-untyped-def]
@@ -69,7 +70,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.collect import rough_target_for, scenario_area
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
-    from mission.spec import MissionSpec, Timeouts
+    from mission.spec import MissionSpec, Thresholds, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.sitl import scenario_vehicle_kwargs
     from sim.vehicle import SimVehicle
@@ -79,7 +80,8 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     sim = SimVehicle(seed=ep.index, **scenario_vehicle_kwargs(scenario))
     rough = (rough_target_for(scenario, SPLIT_SEED_BASE[ep.split] + ep.index) if ep.prior == "benchmark"
              else scenario_area(scenario))
-    spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps))
+    spec = MissionSpec(scenario.instruction, rough_target=rough, timeouts=Timeouts(max_steps=ep.max_steps),
+                       thresholds=Thresholds(stop_threshold=ep.stop_threshold))
     policy = _policy(ep.policy, scenario, ep.checkpoint)
     runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,
                            spec, log=None, config=RunnerConfig(fly_abort=False))
@@ -111,12 +113,12 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
 
 def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_steps: int,
              checkpoint: str | None = None, progress: bool = True, prior: str = "benchmark",
-             start_index: int = 0) -> dict[str, Any]:
+             start_index: int = 0, stop_threshold: float = 0.5) -> dict[str, Any]:
     """Run every policy on the same scenarios (episodes start_index .. start_index + episodes - 1);
     return the table rows and per-episode results."""
     from mission.metrics import EpisodeResult, aggregate
 
-    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior)
+    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior, stop_threshold)
             for i in range(start_index, start_index + episodes) for p in policies]
     done: list[dict[str, Any]] = []
     bar = _progress(len(jobs), progress)
@@ -137,7 +139,8 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
         results = [EpisodeResult(d["stopped"], d["final_position"], d["trajectory"], d["target_position"],
                                  d["gt_path_length_m"], d["gt_end_position"], d["landing_error_m"]) for d in eps]
         rows[p] = aggregate(results)
-    return {"split": split, "episodes": episodes, "start_index": start_index, "prior": prior, "rows": rows,
+    return {"split": split, "episodes": episodes, "start_index": start_index, "prior": prior,
+            "stop_threshold": stop_threshold, "rows": rows,
             "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
                                       key=lambda d: (d["policy"], d["index"]))}
 
@@ -166,6 +169,8 @@ def format_table(report: dict[str, Any]) -> str:
     first = report.get("start_index", 0)
     span = f" ({first}..{first + report['episodes'] - 1})" if first else ""
     head = f"split {report['split']}, {report['episodes']} episodes{span}, prior {report.get('prior', 'benchmark')}"
+    if report.get("stop_threshold", 0.5) != 0.5:
+        head += f", stop threshold {report['stop_threshold']}"
     cols = "policy            | " + " | ".join(f"{g:^27}" for g in ("Full", "Easy", "Hard")) + " | land err"
     sub = "                  | " + " | ".join("  NE    SR    OSR   SPL   n" for _ in range(3)) + " |    m"
     lines = [head, cols, sub, "-" * len(cols)]
@@ -199,8 +204,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--prior", default="benchmark", choices=PRIOR_MODES,
                    help="benchmark: a rough target area every episode (default); scenario: only the "
                         "scenario's own hints (often none: the policy must search)")
+    p.add_argument("--stop-threshold", type=float, default=0.5,
+                   help="land when stop_prob is above this (a mission file's thresholds.stop_threshold; "
+                        "default 0.5)")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
+    if not 0.0 <= args.stop_threshold < 1.0:
+        raise UserError(f"--stop-threshold must be in [0, 1), got {args.stop_threshold}")
     if args.episodes < 1 or args.start_index < 0 or args.start_index + args.episodes > MAX_EVAL_EPISODES:
         raise UserError(f"--episodes >= 1 and --start-index >= 0, within the first {MAX_EVAL_EPISODES} episodes")
     if args.workers < 1:
@@ -212,7 +222,7 @@ def main(argv: list[str]) -> int:
         if name not in policy_names():
             raise UserError(f"unknown policy {name!r} (choose from {', '.join(policy_names())})")
     report = evaluate(policies, args.split, args.episodes, args.workers, args.max_steps, args.checkpoint,
-                      prior=args.prior, start_index=args.start_index)
+                      prior=args.prior, start_index=args.start_index, stop_threshold=args.stop_threshold)
     print(format_table(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))

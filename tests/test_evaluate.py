@@ -46,3 +46,21 @@ def test_eval_start_index_flies_the_later_episodes(tmp_path: Path) -> None:
     assert [d["index"] for d in detail] == [5, 6]
     for d in detail:
         assert d["target_position"][:2] == pytest.approx(episode_scenario("unseen-map", d["index"]).target_ne)
+
+
+def test_eval_stop_threshold_is_the_missions(tmp_path: Path) -> None:
+    # The baseline answers stop_prob 0.95 over a confirmed target: it lands on seen episode 1 at the
+    # default threshold, and never under a mission threshold above 0.95.
+    def fly(*extra: str) -> dict:
+        out = tmp_path / "eval.json"
+        proc = flightapp("eval", "--split", "seen", "--episodes", "1", "--start-index", "1", "--policy", "baseline",
+                         "--workers", "1", "--max-steps", "120", "--json", str(out), *extra, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return {"stdout": proc.stdout, **json.loads(out.read_text())}
+
+    default, strict = fly(), fly("--stop-threshold", "0.96")
+    assert default["stop_threshold"] == 0.5 and default["episodes_detail"][0]["stopped"]
+    assert "stop threshold 0.96" in strict["stdout"] and strict["stop_threshold"] == 0.96
+    (detail,) = strict["episodes_detail"]
+    assert not detail["stopped"] and detail["reason"].startswith("horizon")
+    assert_one_line_error(flightapp("eval", "--stop-threshold", "1.0", "--episodes", "1"), "--stop-threshold")
