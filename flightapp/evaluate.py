@@ -20,6 +20,7 @@ from typing import Any
 
 from flightapp.errors import UserError
 from flightapp.workers import share_cores
+from mission.spec import MissionSpecError, Thresholds
 
 DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav", "oracle")
 # benchmark: every episode gets a rough target area (TravelUAV gives a direction prior at every step);
@@ -39,7 +40,7 @@ class EpisodeSpec:
     max_steps: int
     checkpoint: str | None
     prior: str = "benchmark"  # PRIOR_MODES
-    stop_threshold: float = 0.5  # a mission file's thresholds.stop_threshold
+    stop_threshold: float = Thresholds.stop_threshold  # a mission file's thresholds.stop_threshold
 
 
 def episode_scenario(split: str, index: int):  # type: ignore[no-untyped-def]
@@ -70,7 +71,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.collect import rough_target_for, scenario_area
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
-    from mission.spec import MissionSpec, Thresholds, Timeouts
+    from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.sitl import scenario_vehicle_kwargs
     from sim.vehicle import SimVehicle
@@ -113,7 +114,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
 
 def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_steps: int,
              checkpoint: str | None = None, progress: bool = True, prior: str = "benchmark",
-             start_index: int = 0, stop_threshold: float = 0.5) -> dict[str, Any]:
+             start_index: int = 0, stop_threshold: float = Thresholds.stop_threshold) -> dict[str, Any]:
     """Run every policy on the same scenarios (episodes start_index .. start_index + episodes - 1);
     return the table rows and per-episode results."""
     from mission.metrics import EpisodeResult, aggregate
@@ -169,7 +170,7 @@ def format_table(report: dict[str, Any]) -> str:
     first = report.get("start_index", 0)
     span = f" ({first}..{first + report['episodes'] - 1})" if first else ""
     head = f"split {report['split']}, {report['episodes']} episodes{span}, prior {report.get('prior', 'benchmark')}"
-    if report.get("stop_threshold", 0.5) != 0.5:
+    if report.get("stop_threshold", Thresholds.stop_threshold) != Thresholds.stop_threshold:
         head += f", stop threshold {report['stop_threshold']}"
     cols = "policy            | " + " | ".join(f"{g:^27}" for g in ("Full", "Easy", "Hard")) + " | land err"
     sub = "                  | " + " | ".join("  NE    SR    OSR   SPL   n" for _ in range(3)) + " |    m"
@@ -204,13 +205,15 @@ def main(argv: list[str]) -> int:
     p.add_argument("--prior", default="benchmark", choices=PRIOR_MODES,
                    help="benchmark: a rough target area every episode (default); scenario: only the "
                         "scenario's own hints (often none: the policy must search)")
-    p.add_argument("--stop-threshold", type=float, default=0.5,
+    p.add_argument("--stop-threshold", type=float, default=Thresholds.stop_threshold,
                    help="land when stop_prob is above this (a mission file's thresholds.stop_threshold; "
-                        "default 0.5)")
+                        f"default {Thresholds.stop_threshold})")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
-    if not 0.0 <= args.stop_threshold < 1.0:
-        raise UserError(f"--stop-threshold must be in [0, 1), got {args.stop_threshold}")
+    try:
+        Thresholds(stop_threshold=args.stop_threshold)
+    except MissionSpecError as e:
+        raise UserError(f"--stop-threshold: {e}") from None
     if args.episodes < 1 or args.start_index < 0 or args.start_index + args.episodes > MAX_EVAL_EPISODES:
         raise UserError(f"--episodes >= 1 and --start-index >= 0, within the first {MAX_EVAL_EPISODES} episodes")
     if args.workers < 1:
