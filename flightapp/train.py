@@ -294,6 +294,7 @@ class TrainArgs:
     route_info: float = 0.0  # > 0: the routing information loss with this weight (stage 1; config)
     router_lr: float | None = None  # lr of the router's text projection (default: lr)
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
+    near_weight: float = 1.0  # stage 1 draws samples within the success radius W times as often
 
 
 def _init_config(init: Path) -> dict[str, Any]:
@@ -382,6 +383,14 @@ def train(args: TrainArgs) -> Path:
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model.to(device)
     steps_for = {1: args.stage1_steps, 2: args.stage2_steps}
+    # Where landing is decided (within the success radius) is ~14 % of the samples, and the closed-loop
+    # failures are landings there on the wrong object: stage 1 (perception) can see those frames more often.
+    weights_for: dict[int, np.ndarray | None] = {1: None, 2: None}
+    if args.near_weight != 1.0:
+        from mission.metrics import SUCCESS_RADIUS_M
+
+        near = data.arrays["target_distance"] <= SUCCESS_RADIUS_M
+        weights_for[1] = np.where(near, args.near_weight, 1.0)
     t0 = time.perf_counter()
     done_here = 0
     while state["stage"] <= 2:
@@ -407,7 +416,8 @@ def train(args: TrainArgs) -> Path:
         bar = _bar(total, state["step"], f"stage {stage}", rank == 0)
         model.train()
         while state["step"] < total:
-            idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world)
+            idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world,
+                                 weights_for[stage])
             # Noise (Gumbel, flow time, eps) is a function of (seed, stage, step, rank) too: resumes are exact.
             torch.manual_seed(((args.seed * 7 + stage) * 1_000_003 + state["step"]) * 16 + rank)
             batch = data.batch(idx, np.random.default_rng([args.seed, stage, state["step"], rank]),
@@ -445,11 +455,14 @@ def train(args: TrainArgs) -> Path:
     return out
 
 
-def _batch_indices(n: int, bs: int, seed: int, stage: int, step: int, rank: int, world: int) -> np.ndarray:
-    """The data order is a pure function of (seed, stage, epoch, step): resuming replays it exactly."""
+def _batch_indices(n: int, bs: int, seed: int, stage: int, step: int, rank: int, world: int,
+                   weights: np.ndarray | None = None) -> np.ndarray:
+    """The data order is a pure function of (seed, stage, epoch, step): resuming replays it exactly.
+    With `weights` an epoch is n draws with replacement in proportion to them, not a permutation."""
     per_epoch = max(1, n // (bs * world))
     epoch, pos = divmod(step, per_epoch)
-    order = np.random.default_rng([seed, stage, epoch]).permutation(n)
+    rng = np.random.default_rng([seed, stage, epoch])
+    order = rng.permutation(n) if weights is None else rng.choice(n, size=n, p=weights / weights.sum())
     start = (pos * world + rank) * bs
     return order[start:start + bs] if start + bs <= n else order[:bs]
 
@@ -463,7 +476,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "batch_size": args.batch_size, "lr": args.lr, "weight_decay": args.weight_decay,
             "new_lr": args.new_lr, "router_lr": args.router_lr, "negatives": args.negatives, "referents": args.referents,
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
-            "joint": args.joint, "colour_synonyms": args.colour_synonyms,
+            "joint": args.joint, "colour_synonyms": args.colour_synonyms, "near_weight": args.near_weight,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -510,6 +523,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--referents", type=float, default=0.0,
                    help="share of the rest rewritten to name another object in view, with its cells as the "
                         "target mask (stage 1; shards with pair_cells; see ShardDataset)")
+    p.add_argument("--near-weight", type=float, default=1.0,
+                   help="stage 1 draws samples within the success radius W times as often (1..10)")
     p.add_argument("--referent-contrast", type=float, default=0.0,
                    help="share of the referents that name an object of the instruction's colour and another "
                         "category when one is in view (0..1; see ShardDataset)")
@@ -571,6 +586,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--referent-contrast must be in [0, 1]")
     if a.referent_contrast > 0 and a.referents <= 0:
         raise UserError("--referent-contrast weights the referents: add --referents F")
+    if not (math.isfinite(a.near_weight) and 1 <= a.near_weight <= 10):
+        raise UserError("--near-weight must be in [1, 10]")
     if not 0 <= a.stop_referents <= 0.9:
         raise UserError("--stop-referents must be in [0, 0.9]")
     if a.router_lr is not None and not (math.isfinite(a.router_lr) and a.router_lr > 0):
@@ -594,7 +611,7 @@ def main(argv: list[str]) -> int:
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,
-                     router_lr=a.router_lr)
+                     router_lr=a.router_lr, near_weight=a.near_weight)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

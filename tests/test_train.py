@@ -344,6 +344,26 @@ def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path
               "--stage1-steps", "1", "--stage2-steps", "0"])
 
 
+def test_near_weight_draws_the_samples_near_the_target_more_often_in_stage_one(dataset: Path,
+                                                                              tmp_path: Path) -> None:
+    from flightapp.errors import UserError
+    from flightapp.train import _batch_indices, main
+
+    n, bs = 1000, 50
+    weights = np.where(np.arange(n) < 100, 3.0, 1.0)  # the first 100 "near": 300 of 1,200 weight units
+    epoch = np.concatenate([_batch_indices(n, bs, 0, 1, step, 0, 1, weights) for step in range(n // bs)])
+    assert 0.2 < np.mean(epoch < 100) < 0.3  # 0.1 without the weights
+    again = np.concatenate([_batch_indices(n, bs, 0, 1, step, 0, 1, weights) for step in range(n // bs)])
+    assert np.array_equal(epoch, again)  # still a function of (seed, stage, epoch, step): resumable
+    plain = np.concatenate([_batch_indices(n, bs, 0, 1, step, 0, 1) for step in range(n // bs)])
+    assert np.array_equal(np.sort(plain), np.arange(n))  # no weights: a permutation, as before the option
+    out = tmp_path / "near"
+    train(TrainArgs(dataset, out, stage1_steps=2, stage2_steps=1, batch_size=4, threads=1, near_weight=3.0))
+    assert json.loads((out / "meta.json").read_text())["near_weight"] == 3.0
+    with pytest.raises(UserError, match="--near-weight"):
+        main(["--data", str(dataset), "--out", str(tmp_path / "bad"), "--near-weight", "0.5"])
+
+
 def test_colour_synonyms_rename_colours_to_look_alikes_and_the_lexicon_is_added_to_an_init(
         dataset: Path, tmp_path: Path) -> None:
     from flightapp.errors import UserError
