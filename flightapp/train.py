@@ -385,12 +385,11 @@ def train(args: TrainArgs) -> Path:
     steps_for = {1: args.stage1_steps, 2: args.stage2_steps}
     # Where landing is decided (within the success radius) is ~14 % of the samples, and the closed-loop
     # failures are landings there on the wrong object: stage 1 (perception) can see those frames more often.
-    weights_for: dict[int, np.ndarray | None] = {1: None, 2: None}
+    near_weights = None
     if args.near_weight != 1.0:
         from mission.metrics import SUCCESS_RADIUS_M
 
-        near = data.arrays["target_distance"] <= SUCCESS_RADIUS_M
-        weights_for[1] = np.where(near, args.near_weight, 1.0)
+        near_weights = np.where(data.arrays["target_distance"] <= SUCCESS_RADIUS_M, args.near_weight, 1.0)
     t0 = time.perf_counter()
     done_here = 0
     while state["stage"] <= 2:
@@ -417,7 +416,7 @@ def train(args: TrainArgs) -> Path:
         model.train()
         while state["step"] < total:
             idx = _batch_indices(len(data), args.batch_size, args.seed, stage, state["step"], rank, world,
-                                 weights_for[stage])
+                                 near_weights if stage == 1 else None)
             # Noise (Gumbel, flow time, eps) is a function of (seed, stage, step, rank) too: resumes are exact.
             torch.manual_seed(((args.seed * 7 + stage) * 1_000_003 + state["step"]) * 16 + rank)
             batch = data.batch(idx, np.random.default_rng([args.seed, stage, state["step"], rank]),
