@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from flightapp.errors import UserError
+from flightapp.landing_check import LANDING_CHECKS
 from flightapp.workers import share_cores
 from mission.spec import MissionSpecError, Thresholds
 
@@ -41,6 +42,7 @@ class EpisodeSpec:
     checkpoint: str | None
     prior: str = "benchmark"  # PRIOR_MODES
     stop_threshold: float = Thresholds.stop_threshold  # a mission file's thresholds.stop_threshold
+    landing_check: str = "none"  # flightapp/landing_check.py LANDING_CHECKS
 
 
 def episode_scenario(split: str, index: int):  # type: ignore[no-untyped-def]
@@ -71,6 +73,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.collect import rough_target_for, scenario_area
     from flightapp.inprocess_vehicle import InProcessVehicle
     from flightapp.runner import MissionRunner, RunnerConfig
+    from flightapp.landing_check import make_landing_check
     from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.sitl import scenario_vehicle_kwargs
@@ -85,7 +88,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
                        thresholds=Thresholds(stop_threshold=ep.stop_threshold))
     policy = _policy(ep.policy, scenario, ep.checkpoint)
     runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,
-                           spec, log=None, config=RunnerConfig(fly_abort=False))
+                           spec, log=None, config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(ep.landing_check))
     t0 = time.perf_counter()
     result = asyncio.run(runner.run())
     target = world.target
@@ -114,12 +117,14 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
 
 def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_steps: int,
              checkpoint: str | None = None, progress: bool = True, prior: str = "benchmark",
-             start_index: int = 0, stop_threshold: float = Thresholds.stop_threshold) -> dict[str, Any]:
+             start_index: int = 0, stop_threshold: float = Thresholds.stop_threshold,
+             landing_check: str = "none") -> dict[str, Any]:
     """Run every policy on the same scenarios (episodes start_index .. start_index + episodes - 1);
     return the table rows and per-episode results."""
     from mission.metrics import EpisodeResult, aggregate
 
-    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior, stop_threshold)
+    jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior, stop_threshold,
+                        landing_check)
             for i in range(start_index, start_index + episodes) for p in policies]
     done: list[dict[str, Any]] = []
     bar = _progress(len(jobs), progress)
@@ -141,7 +146,7 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
                                  d["gt_path_length_m"], d["gt_end_position"], d["landing_error_m"]) for d in eps]
         rows[p] = aggregate(results)
     return {"split": split, "episodes": episodes, "start_index": start_index, "prior": prior,
-            "stop_threshold": stop_threshold, "rows": rows,
+            "stop_threshold": stop_threshold, "landing_check": landing_check, "rows": rows,
             "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
                                       key=lambda d: (d["policy"], d["index"]))}
 
@@ -172,6 +177,8 @@ def format_table(report: dict[str, Any]) -> str:
     head = f"split {report['split']}, {report['episodes']} episodes{span}, prior {report.get('prior', 'benchmark')}"
     if report.get("stop_threshold", Thresholds.stop_threshold) != Thresholds.stop_threshold:
         head += f", stop threshold {report['stop_threshold']}"
+    if report.get("landing_check", "none") != "none":
+        head += f", landing check {report['landing_check']}"
     cols = "policy            | " + " | ".join(f"{g:^27}" for g in ("Full", "Easy", "Hard")) + " | land err"
     sub = "                  | " + " | ".join("  NE    SR    OSR   SPL   n" for _ in range(3)) + " |    m"
     lines = [head, cols, sub, "-" * len(cols)]
@@ -208,6 +215,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("--stop-threshold", type=float, default=Thresholds.stop_threshold,
                    help="land when stop_prob is above this (a mission file's thresholds.stop_threshold; "
                         f"default {Thresholds.stop_threshold})")
+    p.add_argument("--landing-check", default="none", choices=LANDING_CHECKS,
+                   help="colour: a stop lands only where the colour baseline's detector confirms the named "
+                        "object (flightapp mission's default); none (default here): the policy's own stop, "
+                        "as the policies are compared")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
     try:
@@ -225,7 +236,8 @@ def main(argv: list[str]) -> int:
         if name not in policy_names():
             raise UserError(f"unknown policy {name!r} (choose from {', '.join(policy_names())})")
     report = evaluate(policies, args.split, args.episodes, args.workers, args.max_steps, args.checkpoint,
-                      prior=args.prior, start_index=args.start_index, stop_threshold=args.stop_threshold)
+                      prior=args.prior, start_index=args.start_index, stop_threshold=args.stop_threshold,
+                      landing_check=args.landing_check)
     print(format_table(report))
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))

@@ -21,6 +21,7 @@ import numpy as np
 
 from flightapp.errors import UserError
 from flightapp.runner import MissionResult, MissionRunner, OperatorInbox, RunnerConfig
+from flightapp.landing_check import LANDING_CHECKS, make_landing_check
 from mission.spec import MissionSpec, MissionSpecError, validate_instruction
 
 SUCCESS_RADIUS_M = 20.0
@@ -40,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy-token", metavar="T",
                    help="shared token for a remote policy server (default $FLIGHTAPP_POLICY_TOKEN)")
     p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the one shipped in the package)")
+    p.add_argument("--landing-check", default="colour", choices=LANDING_CHECKS,
+                   help="colour (default): the policy's stop lands only where the colour baseline's detector "
+                        "confirms the named object below; none: the policy's stop lands as it is")
     p.add_argument("--log-dir", default="logs", help="where the MCAP goes (default logs/)")
     p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     p.add_argument("--lockstep", action="store_true", help="in-process sim, faster than real time, no MAVLink")
@@ -197,7 +201,8 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
     target = _target_for(scenario, spec.instruction) if scenario is not None else None
     sitl = None
     log.json("/mission/config", {"policy": policy.name, "scenario": None if scenario is None else scenario.to_dict(),
-                                 "connect": args.connect, "lockstep": args.lockstep, "seed": args.seed})
+                                 "connect": args.connect, "lockstep": args.lockstep, "seed": args.seed,
+                                 "landing_check": args.landing_check})
     try:
         if args.lockstep:
             from flightapp.inprocess_vehicle import InProcessVehicle
@@ -236,7 +241,8 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
             vehicle = MavsdkVehicle(url, ScaledWallClock(args.speed) if sitl is not None else None)
         runner = MissionRunner(vehicle, camera, policy, spec, log, operator,
                                RunnerConfig(connect_timeout_s=args.connect_timeout,
-                                            take_control_airborne=args.take_control))
+                                            take_control_airborne=args.take_control),
+                               landing_check=make_landing_check(args.landing_check))
         server = None
         try:
             if args.monitor_port is not None:

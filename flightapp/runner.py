@@ -13,6 +13,7 @@ import asyncio
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pymap3d
@@ -37,6 +38,9 @@ from mission.state_machine import (
     StepInput,
     VehicleFacts,
 )
+
+if TYPE_CHECKING:
+    from flightapp.landing_check import LandingCheck
 
 # Modes the autopilot may show as a consequence of each app command (PX4 goes TAKEOFF -> HOLD by
 # itself, LAND -> disarmed/READY, RTL -> LAND ...). Any other change while airborne is the pilot.
@@ -151,6 +155,7 @@ class MissionRunner:
         log=None,  # type: ignore[no-untyped-def]  # flightapp.mcap_log.FlightLog or None
         operator: OperatorInbox | None = None,
         config: RunnerConfig | None = None,
+        landing_check: LandingCheck | None = None,
     ) -> None:
         self.vehicle = vehicle
         self.camera = camera
@@ -179,6 +184,7 @@ class MissionRunner:
         self._last_result: PolicyResult | None = None
         self._search: SearchPlan | None = None
         self._leads = LeadTracker()  # used only while a search pattern stands in for the prior
+        self.landing_check = landing_check  # vetoes stops on unconfirmed objects (flightapp/landing_check.py)
         self.latest: dict[str, object] = {}  # for the monitor: last observation/result/setpoint
 
     # -- main loop ---------------------------------------------------------------------------
@@ -187,6 +193,8 @@ class MissionRunner:
         if self.log is not None:
             self.log.clock_ns = self._t_ns  # everything logged from here on shares the runner's clock
         self.policy.reset(self.spec.instruction)
+        if self.landing_check is not None:
+            self.landing_check.reset(self.spec.instruction)
         self._log_json("/mission/spec", self.spec.to_dict())
         start = self.clock.now()
         self._last_answer_s = start
@@ -208,6 +216,9 @@ class MissionRunner:
                 if fault is None:
                     result = await self._ask_policy(obs)
                     self._follow_sightings(obs, result)
+                    if self.landing_check is not None:
+                        self.landing_check.observe(obs)
+                        result = self._checked_stop(obs, result)
                 else:
                     self._log_json("/policy/output", {"step": obs.step, "policy": self.policy.name,
                                                       "answered": False, "skipped": fault})
@@ -303,6 +314,18 @@ class MissionRunner:
         text = self._leads.update(sighting, float(obs.position_ned[0]), float(obs.position_ned[1]))
         if text is not None:
             self._event(text)
+
+    def _checked_stop(self, obs: Observation, result: PolicyResult | None) -> PolicyResult | None:
+        """A stop lands only where the landing check has confirmed the named object; otherwise the
+        state machine is shown no stop, and the policy flies on and is asked again."""
+        assert self.landing_check is not None
+        if self.sm.phase is not Phase.REACH or result is None or result.stop_prob <= self.sm.config.stop_threshold:
+            return result  # only a stop in REACH lands (mission/state_machine.py)
+        if self.landing_check.confirms(float(obs.position_ned[0]), float(obs.position_ned[1])):
+            return result
+        self._event(f"stop p={result.stop_prob:.2f} refused: the {self.landing_check.name} landing check has "
+                    "not confirmed the target below")
+        return replace(result, stop_prob=0.0)
 
     async def _ask_policy(self, obs: Observation) -> PolicyResult | None:
         """Ask with a deadline. Lockstep: inline (no sim time passes). Wall clock: in a worker thread;
