@@ -72,8 +72,8 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     from flightapp.cameras import SimCameraSource
     from flightapp.collect import rough_target_for, scenario_area
     from flightapp.inprocess_vehicle import InProcessVehicle
-    from flightapp.runner import MissionRunner, RunnerConfig
     from flightapp.landing_check import make_landing_check
+    from flightapp.runner import MissionRunner, RunnerConfig
     from mission.spec import MissionSpec, Timeouts
     from sim.expert import expert_path, gt_path_length
     from sim.sitl import scenario_vehicle_kwargs
@@ -88,7 +88,8 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
                        thresholds=Thresholds(stop_threshold=ep.stop_threshold))
     policy = _policy(ep.policy, scenario, ep.checkpoint)
     runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(world, lambda: sim.pose_snapshot[:2]), policy,
-                           spec, log=None, config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(ep.landing_check))
+                           spec, log=None, config=RunnerConfig(fly_abort=False),
+                           landing_check=make_landing_check(ep.landing_check))
     t0 = time.perf_counter()
     result = asyncio.run(runner.run())
     target = world.target

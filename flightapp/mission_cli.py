@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from flightapp.errors import UserError
-from flightapp.runner import MissionResult, MissionRunner, OperatorInbox, RunnerConfig
 from flightapp.landing_check import LANDING_CHECKS, make_landing_check
+from flightapp.runner import MissionResult, MissionRunner, OperatorInbox, RunnerConfig
 from mission.spec import MissionSpec, MissionSpecError, validate_instruction
 
 SUCCESS_RADIUS_M = 20.0

@@ -319,7 +319,8 @@ class MissionRunner:
         """A stop lands only where the landing check has confirmed the named object; otherwise the
         state machine is shown no stop, and the policy flies on and is asked again."""
         assert self.landing_check is not None
-        if self.sm.phase is not Phase.REACH or result is None or result.stop_prob <= self.sm.config.stop_threshold:
+        if (self.sm.phase is not Phase.REACH or result is None
+                or result.stop_prob <= self.sm.config.stop_threshold):
             return result  # only a stop in REACH lands (mission/state_machine.py)
         if self.landing_check.confirms(float(obs.position_ned[0]), float(obs.position_ned[1])):
             return result

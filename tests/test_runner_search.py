@@ -11,7 +11,7 @@ from flightapp.inprocess_vehicle import InProcessVehicle
 from flightapp.mcap_log import FlightLog
 from flightapp.mcap_read import read_messages
 from flightapp.policy import Observation, PolicyResult
-from flightapp.runner import MissionRunner, RunnerConfig
+from flightapp.runner import MissionResult, MissionRunner, RunnerConfig
 from mission.action import Waypoint
 from mission.leads import LEAD_OVERHEAD_STEPS, Sighting
 from mission.search import POINT_SPACING_M, SEARCH_LANE_M
@@ -161,16 +161,17 @@ class GoAndStop:
         return PolicyResult(Waypoint(max(-1.0, min(5.0, fwd)), dz, turn), stop, True)
 
 
-def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path) -> tuple[object, str]:
+def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path) -> tuple[MissionResult, str]:
     from flightapp.landing_check import make_landing_check
 
     scenario = default_scenario()
     sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
     log = FlightLog.open(tmp_path, f"check-{check}")
     try:
-        runner = MissionRunner(InProcessVehicle(sim), SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2]),
-                               GoAndStop(goal), MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=110)),
-                               log=log, config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(check))
+        camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
+        spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=110))
+        runner = MissionRunner(InProcessVehicle(sim), camera, GoAndStop(goal), spec, log=log,
+                               config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(check))
         result = asyncio.run(runner.run())
     finally:
         log.close()
@@ -190,4 +191,5 @@ def test_the_colour_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_ove
     assert not refused.landed and "refused: the colour landing check has not confirmed the target" in events
     landed, events = _fly_to((truck.north, truck.east), "colour", tmp_path)
     assert landed.landed and landed.policy_stopped and "refused" not in events
-    assert math.hypot(landed.final_position_ned[0] - truck.north, landed.final_position_ned[1] - truck.east) < 5.0
+    end = landed.final_position_ned
+    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
