@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import select
 import sys
 from collections.abc import Callable, Sequence
 
@@ -105,6 +106,16 @@ COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
 }
 
 
+def _reader_gone() -> bool:
+    """Whether stdout is a pipe whose reader has closed it (and not, say, a socket that broke)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (OSError, ValueError):
+        return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help"):
@@ -127,6 +138,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"flightapp {name}: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # a bug of ours: say so in one line; FLIGHTAPP_DEBUG=1 shows the traceback
+        if isinstance(e, BrokenPipeError) and _reader_gone():
+            # `flightapp log info ... | head`: the reader has what it wanted. Point stdout at /dev/null so
+            # the interpreter's last flush does not fail again, and exit as a tool killed by SIGPIPE does.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141
         if os.environ.get("FLIGHTAPP_DEBUG"):
             raise
         print(f"flightapp {name}: internal error: {type(e).__name__}: {e} (FLIGHTAPP_DEBUG=1 for details)",

@@ -293,3 +293,16 @@ def test_disk_error_is_recorded_not_raised(tmp_path: Path) -> None:
     assert log.failed is not None and "No space left" in log.failed
     log.close()  # no raise
     assert log.closed
+
+
+def test_log_info_into_a_reader_that_stops_early_is_no_error(tmp_path: Path) -> None:
+    # `flightapp log info FILE | head -1`: the reader closes the pipe before the tool has written.
+    with _open(tmp_path) as log:
+        log.json("/mission/spec", {"instruction": "land on the red truck"})
+    proc = subprocess.Popen([sys.executable, "-m", "flightapp.cli", "log", "info", str(log.path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(60) == 141 and err == "", err  # as a tool killed by SIGPIPE; nothing on stderr
