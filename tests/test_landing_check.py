@@ -1,0 +1,76 @@
+"""The landing check against the simulator: a stop over a same-colour object of another size is refused."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+from flightapp.cameras import SimCameraSource
+from flightapp.inprocess_vehicle import InProcessVehicle
+from flightapp.landing_check import make_landing_check
+from flightapp.mcap_log import FlightLog
+from flightapp.mcap_read import read_messages
+from flightapp.policy import Observation, PolicyResult
+from flightapp.runner import MissionResult, MissionRunner, RunnerConfig
+from mission.action import Waypoint
+from mission.spec import MissionSpec, Timeouts
+from sim.scenario import default_scenario
+from sim.sitl import scenario_vehicle_kwargs
+from sim.vehicle import SimVehicle
+
+
+class GoAndStop:
+    """Flies to a fixed ground point, descends to 12 m over it and asks to stop there: a policy that has
+    taken whatever stands at that point for the target."""
+
+    name = "go-and-stop"
+
+    def __init__(self, goal: tuple[float, float]) -> None:
+        self.goal = goal
+
+    def reset(self, instruction: str) -> None:
+        pass
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        dn, de = self.goal[0] - obs.position_ned[0], self.goal[1] - obs.position_ned[1]
+        dist = math.hypot(dn, de)
+        bearing = math.atan2(de, dn) - obs.yaw_rad
+        bearing = math.atan2(math.sin(bearing), math.cos(bearing))
+        fwd = dist * math.cos(bearing)
+        turn = max(-0.7, min(0.7, bearing)) if dist > 4.0 else 0.0
+        dz = max(-2.0, min(2.0, obs.altitude_m - (12.0 if dist < 15.0 else 25.0)))
+        stop = 0.9 if dist < 2.5 and obs.altitude_m < 16.0 else 0.0
+        return PolicyResult(Waypoint(max(-1.0, min(5.0, fwd)), dz, turn), stop, True)
+
+
+def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path) -> tuple[MissionResult, str]:
+    scenario = default_scenario()
+    sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
+    log = FlightLog.open(tmp_path, f"check-{check}")
+    try:
+        camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
+        spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=110))
+        runner = MissionRunner(InProcessVehicle(sim), camera, GoAndStop(goal), spec, log=log,
+                               config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(check))
+        result = asyncio.run(runner.run())
+    finally:
+        log.close()
+    return result, " ".join(m.data.message for m in read_messages(log.path, ["/events"]))
+
+
+def test_the_colour_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_truck_land(
+        tmp_path: Path) -> None:
+    world = default_scenario().world()
+    truck = world.target
+    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
+    assert truck is not None
+    # Without the check the stop over the car lands: it is the check that refuses it.
+    unchecked, _ = _fly_to((car.north, car.east), "none", tmp_path)
+    assert unchecked.landed and unchecked.policy_stopped
+    refused, events = _fly_to((car.north, car.east), "colour", tmp_path)
+    assert not refused.landed and "refused: the colour landing check has not confirmed the target" in events
+    landed, events = _fly_to((truck.north, truck.east), "colour", tmp_path)
+    assert landed.landed and landed.policy_stopped and "refused" not in events
+    end = landed.final_position_ned
+    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
