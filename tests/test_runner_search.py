@@ -135,4 +135,3 @@ def test_an_operator_area_is_never_replaced_by_a_sighting(tmp_path: Path) -> Non
     assert observations and all("lead" not in o for o in observations)
     for o in observations:
         assert math.isclose(o["prior"]["distance_m"], math.dist(o["position_ned"][:2], (130.0, 75.0)), abs_tol=0.5)
-
