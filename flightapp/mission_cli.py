@@ -35,8 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", metavar="URL", help="fly an external vehicle, e.g. udpin://0.0.0.0:14540")
     p.add_argument("--scenario", metavar="FILE", help="SITL world (JSON/TOML); default: the red-truck scenario")
     p.add_argument("--mission", metavar="FILE", help="mission spec TOML (envelope, timeouts, thresholds)")
-    p.add_argument("--policy", default="baseline",
-                   help="freqnav, freqnav-unrouted, baseline (default), oracle (tests only), random, fixed, "
+    p.add_argument("--policy", default="freqnav-assisted",
+                   help="freqnav-assisted (default: FreqNav, with the baseline's search when no area is given), "
+                        "freqnav, freqnav-unrouted, baseline, oracle (tests only), random, fixed, "
                         "or ws://HOST:PORT for a `flightapp serve` policy server")
     p.add_argument("--policy-token", metavar="T",
                    help="shared token for a remote policy server (default $FLIGHTAPP_POLICY_TOKEN)")

@@ -46,13 +46,19 @@ SHIPPED_CHECKPOINTS = {"freqnav": CHECKPOINT_DIR / "freqnav-tiny", "freqnav-unro
 
 
 def policy_names() -> tuple[str, ...]:
-    return ("freqnav", "freqnav-unrouted", "baseline", "oracle", "random", "fixed")
+    return ("freqnav-assisted", "freqnav", "freqnav-unrouted", "baseline", "oracle", "random", "fixed")
 
 
 def make_policy(name: str, scenario=None, checkpoint: str | Path | None = None) -> Policy:  # type: ignore[no-untyped-def]
     """Build a policy by name; `scenario` is needed only by the oracle (it reads ground truth).
 
-    freqnav / freqnav-unrouted load the checkpoint shipped in the package unless `checkpoint` is given."""
+    freqnav / freqnav-unrouted / freqnav-assisted load the checkpoint shipped in the package unless
+    `checkpoint` is given (freqnav-assisted: FreqNav with the baseline's search, flightapp/assisted_policy.py)."""
+    if name == "freqnav-assisted":
+        from flightapp.assisted_policy import SearchAssistedPolicy
+
+        freqnav = make_policy("freqnav", scenario, checkpoint)
+        return SearchAssistedPolicy(freqnav)
     if name in SHIPPED_CHECKPOINTS:
         from flightapp.freqnav.checkpoint import CheckpointError
         from flightapp.freqnav.policy import load_policy

@@ -1,0 +1,102 @@
+"""FreqNav with the baseline's search (flightapp/assisted_policy.py), in the simulator."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from flightapp import mission_cli
+from flightapp.assisted_policy import HANDOVER_PATIENCE, SearchAssistedPolicy
+from flightapp.cameras import SimCameraSource
+from flightapp.inprocess_vehicle import InProcessVehicle
+from flightapp.landing_check import make_landing_check
+from flightapp.mcap_log import FlightLog
+from flightapp.mcap_read import read_messages
+from flightapp.policies import make_policy
+from flightapp.policy import Observation, PolicyResult
+from flightapp.runner import MissionRunner, RunnerConfig
+from mission.action import Waypoint
+from mission.spec import MissionSpec, RoughTarget, Timeouts, direction_prior
+from sim.scenario import default_scenario
+from sim.sitl import scenario_vehicle_kwargs
+from sim.vehicle import SimVehicle
+
+
+def _start_observation(prior_target: RoughTarget | None) -> Observation:
+    world = default_scenario().world()
+    pose = (np.array([0.0, 0.0, -25.0]), np.array([1.0, 0.0, 0.0, 0.0]))  # 25 m over the start, level, north
+    frames = SimCameraSource(world, lambda: pose).capture()
+    prior = direction_prior(0.0, 0.0, 0.0, prior_target)
+    return Observation(step=0, capture_time_s=0.0, front=frames.front, down=frames.down,
+                       instruction="land on the red truck", prior=prior, position_ned=pose[0],
+                       velocity_ned=np.zeros(3), yaw_rad=0.0, altitude_m=25.0)
+
+
+def test_with_an_operator_area_freqnav_flies_and_without_one_the_baseline_searches() -> None:
+    policy = make_policy("freqnav-assisted")
+    policy.reset("land on the red truck")
+    given = policy.predict(_start_observation(RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)))
+    assert given.info["flying"] == "freqnav" and given.bank is not None  # the routed model answered
+    policy.reset("land on the red truck")
+    searching = policy.predict(_start_observation(None))
+    assert searching.info["flying"] == "search" and searching.bank is None and searching.stop_prob == 0.0
+
+
+def test_the_default_mission_searches_without_an_area_then_freqnav_lands_on_the_red_truck(
+        tmp_path: Path) -> None:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        rc = mission_cli.main(["land on the red truck", "--lockstep", "--log-dir", str(tmp_path), "--json"])
+    outcome = json.loads(out.getvalue().strip().splitlines()[-1])
+    assert rc == 0 and outcome["success"] and outcome["distance_to_target_m"] <= 20.0, outcome
+    log = Path(outcome["log_path"])
+    answers = [m.data for m in read_messages(log, ["/policy/output"]) if m.data["answered"]]
+    assert all(a["policy"] == "freqnav-assisted" for a in answers)  # the default policy
+    flying = [a["info"]["flying"] for a in answers]
+    handover = flying.index("freqnav")
+    # The baseline searched first; from its confirmation on FreqNav flew, and its stop is the one that landed.
+    assert handover > 0 and set(flying[:handover]) == {"search"}, flying
+    assert answers[-1]["info"]["flying"] == "freqnav" and answers[-1]["stop_prob"] > 0.5
+
+
+class NeverStops:
+    """Hovers and never asks to stop: a FreqNav that does not take the confirmed object for the target."""
+
+    name = "never-stops"
+
+    def reset(self, instruction: str) -> None:
+        pass
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        return PolicyResult(Waypoint(0.0, 0.0, 0.0), 0.0, True)
+
+
+def test_when_freqnav_does_not_stop_on_the_confirmed_target_the_baseline_lands_on_it(tmp_path: Path) -> None:
+    scenario = default_scenario()
+    sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
+    camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
+    spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=150))
+    log = FlightLog.open(tmp_path, "fallback")
+    try:
+        runner = MissionRunner(InProcessVehicle(sim), camera, SearchAssistedPolicy(NeverStops()), spec,
+                               log=log, config=RunnerConfig(fly_abort=False),
+                               landing_check=make_landing_check("colour"))
+        result = asyncio.run(runner.run())
+    finally:
+        log.close()
+    answers = [m.data for m in read_messages(log.path, ["/policy/output"]) if m.data["answered"]]
+    flying = [a["info"]["flying"] for a in answers]
+    first = flying.index("freqnav")
+    # FreqNav had its HANDOVER_PATIENCE answers over the confirmed truck; then the baseline flew and landed.
+    assert flying[first:first + HANDOVER_PATIENCE] == ["freqnav"] * HANDOVER_PATIENCE
+    assert set(flying[first + HANDOVER_PATIENCE:]) == {"baseline"}
+    truck = scenario.world().target
+    assert truck is not None and result.landed and result.policy_stopped
+    end = result.final_position_ned
+    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
