@@ -113,6 +113,7 @@ def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
         "gt_end_position": tuple(float(x) for x in gt[-1]),
         "landing_error_m": landing_error,
         "reason": result.reason, "steps": result.steps, "wall_s": time.perf_counter() - t0,
+        **({"flown": dict(policy.flown)} if hasattr(policy, "flown") else {}),  # freqnav-assisted: who flew
     }
 
 

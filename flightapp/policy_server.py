@@ -82,7 +82,8 @@ class FreqNavServed:
 
 
 class PerSessionServed:
-    """Policies without a batched form (the classical baseline): one instance per vehicle, in turn."""
+    """Policies without a batched form (the classical baseline, freqnav-assisted): one instance per
+    vehicle, in turn."""
 
     def __init__(self, name: str) -> None:
         from flightapp.policies import make_policy
@@ -91,7 +92,7 @@ class PerSessionServed:
         self._make()  # fail now, not at the first vehicle, if it cannot be built
         self.name = name
         self.sha256 = ""
-        self.needs_prior = False  # the baseline searches by itself
+        self.needs_prior = False  # these search by themselves
 
     def new_session(self) -> Any:
         return self._make()
@@ -373,7 +374,8 @@ def main(argv: list[str]) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; others need --token)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT)
-    p.add_argument("--policy", default="freqnav", help="freqnav (default), freqnav-unrouted, baseline, random, fixed")
+    p.add_argument("--policy", default="freqnav",
+                   help="freqnav (default), freqnav-unrouted, freqnav-assisted, baseline, random, fixed")
     p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the shipped one)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--token", help="shared token the vehicles must present (required off loopback)")

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from flightapp import mission_cli
-from flightapp.assisted_policy import HANDOVER_PATIENCE, SearchAssistedPolicy
+from flightapp.assisted_policy import HANDOVER_PATIENCE, STUCK_STOPS, SearchAssistedPolicy
 from flightapp.cameras import SimCameraSource
 from flightapp.inprocess_vehicle import InProcessVehicle
 from flightapp.landing_check import make_landing_check
@@ -65,38 +65,58 @@ def test_the_default_mission_searches_without_an_area_then_freqnav_lands_on_the_
     assert answers[-1]["info"]["flying"] == "freqnav" and answers[-1]["stop_prob"] > 0.5
 
 
-class NeverStops:
-    """Hovers and never asks to stop: a FreqNav that does not take the confirmed object for the target."""
+class Scripted:
+    """Hovers and always (or never) asks to stop: a FreqNav that takes whatever is below for the target,
+    or one that does not take the confirmed object for it."""
 
-    name = "never-stops"
+    name = "scripted"
+
+    def __init__(self, stop_prob: float) -> None:
+        self.stop_prob = stop_prob
 
     def reset(self, instruction: str) -> None:
         pass
 
     def predict(self, obs: Observation) -> PolicyResult:
-        return PolicyResult(Waypoint(0.0, 0.0, 0.0), 0.0, True)
+        return PolicyResult(Waypoint(0.0, 0.0, 0.0), self.stop_prob, True)
 
 
-def test_when_freqnav_does_not_stop_on_the_confirmed_target_the_baseline_lands_on_it(tmp_path: Path) -> None:
+def _fly(policy: SearchAssistedPolicy, spec: MissionSpec, tmp_path: Path) -> tuple[list[str], float]:
+    """Fly the default scenario in lockstep with the landing check; who flew each answer, and where the
+    vehicle landed from the red truck (inf: it did not land on a stop)."""
     scenario = default_scenario()
     sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
     camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
-    spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=150))
-    log = FlightLog.open(tmp_path, "fallback")
+    log = FlightLog.open(tmp_path, "assisted")
     try:
-        runner = MissionRunner(InProcessVehicle(sim), camera, SearchAssistedPolicy(NeverStops()), spec,
-                               log=log, config=RunnerConfig(fly_abort=False),
+        runner = MissionRunner(InProcessVehicle(sim), camera, policy, spec, log=log,
+                               config=RunnerConfig(fly_abort=False),
                                landing_check=make_landing_check("colour"))
         result = asyncio.run(runner.run())
     finally:
         log.close()
     answers = [m.data for m in read_messages(log.path, ["/policy/output"]) if m.data["answered"]]
     flying = [a["info"]["flying"] for a in answers]
+    truck = scenario.world().target
+    assert truck is not None
+    end = result.final_position_ned
+    landed = result.landed and result.policy_stopped
+    return flying, math.hypot(end[0] - truck.north, end[1] - truck.east) if landed else math.inf
+
+
+def test_when_freqnav_does_not_stop_on_the_confirmed_target_the_baseline_lands_on_it(tmp_path: Path) -> None:
+    spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=150))
+    flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.0)), spec, tmp_path)
     first = flying.index("freqnav")
     # FreqNav had its HANDOVER_PATIENCE answers over the confirmed truck; then the baseline flew and landed.
     assert flying[first:first + HANDOVER_PATIENCE] == ["freqnav"] * HANDOVER_PATIENCE
-    assert set(flying[first + HANDOVER_PATIENCE:]) == {"baseline"}
-    truck = scenario.world().target
-    assert truck is not None and result.landed and result.policy_stopped
-    end = result.final_position_ned
-    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
+    assert set(flying[first + HANDOVER_PATIENCE:]) == {"baseline"} and miss_m < 5.0
+
+
+def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_takes_over(tmp_path: Path) -> None:
+    area = RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)  # given: FreqNav flies from the start
+    spec = MissionSpec("land on the red truck", rough_target=area, timeouts=Timeouts(max_steps=150))
+    flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.9)), spec, tmp_path)
+    # Its stops over the start are refused; after STUCK_STOPS of them the baseline flies, and lands.
+    assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and set(flying[STUCK_STOPS:]) == {"baseline"}
+    assert miss_m < 5.0
