@@ -32,8 +32,8 @@ from flightapp.policy import Observation, Policy, PolicyResult
 from mission.spec import RoughTarget, direction_prior
 
 # A small area: the candidate is confirmed, so FreqNav should land on it, not look around it for
-# another (with 40 m, the training prior's radius, it wandered off: 37 of 48 no-area flights landed
-# on seen 0..47 against 41 of 48 with 10 m; README "Session 20").
+# another (with 40 m, the training prior's radius, it wandered off: before the fallback below, 37 of 48
+# no-area flights landed on seen 0..47 against 41 of 48 with 10 m; README "Session 20").
 HANDOVER_RADIUS_M = 10.0
 HANDOVER_PATIENCE = 40  # FreqNav answers over a confirmed target (the red-truck mission stops after ~30)
 STUCK_STOPS = 5  # FreqNav stops on what the baseline has not confirmed before the baseline takes over
@@ -49,7 +49,7 @@ class SearchAssistedPolicy:
                  stop_threshold: float = 0.5) -> None:
         self.freqnav = freqnav
         self.search = search or ColourBaselinePolicy()
-        self.stop_threshold = stop_threshold  # what counts as FreqNav asking to stop
+        self.stop_threshold = stop_threshold  # what counts as FreqNav asking to stop (the mission's default)
         self._handed_over = 0  # answers FreqNav has flown over a target the baseline confirmed
         self._unconfirmed_stops = 0
         self._fallback = False
