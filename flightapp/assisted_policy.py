@@ -22,14 +22,13 @@ Each answer's `info["flying"]` says which flew it: "search", "freqnav" or "basel
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import replace
 
 from flightapp.baseline_policy import ColourBaselinePolicy
-from flightapp.landing_check import CONFIRM_RADIUS_M
+from flightapp.landing_check import is_confirmed_at
 from flightapp.policy import Observation, Policy, PolicyResult
-from mission.spec import RoughTarget, direction_prior
+from mission.spec import RoughTarget, Thresholds, direction_prior
 
 # A small area: the candidate is confirmed, so FreqNav should land on it, not look around it for
 # another (with 40 m, the training prior's radius, it wandered off: before the fallback below, 37 of 48
@@ -46,20 +45,18 @@ class SearchAssistedPolicy:
     needs_prior = False  # the runner passes the operator's own prior; there is no search pattern to follow
 
     def __init__(self, freqnav: Policy, search: ColourBaselinePolicy | None = None,
-                 stop_threshold: float = 0.5) -> None:
+                 stop_threshold: float = Thresholds.stop_threshold) -> None:
         self.freqnav = freqnav
         self.search = search or ColourBaselinePolicy()
         self.stop_threshold = stop_threshold  # what counts as FreqNav asking to stop (the mission's default)
         self._handed_over = 0  # answers FreqNav has flown over a target the baseline confirmed
         self._unconfirmed_stops = 0
-        self._fallback = False
         self.flown: Counter[str] = Counter()  # answers this episode, by who flew them (for evaluation)
 
     def reset(self, instruction: str) -> None:
         self.freqnav.reset(instruction)
         self.search.reset(instruction)
         self._handed_over = self._unconfirmed_stops = 0
-        self._fallback = False
         self.flown = Counter()
 
     def predict(self, obs: Observation) -> PolicyResult:
@@ -72,9 +69,8 @@ class SearchAssistedPolicy:
         goal = found.info.get("goal_ne")
         confirmed = None if goal is None or found.info.get("goal_status") != "accepted" else (
             float(goal[0]), float(goal[1]))
-        self._fallback = self._fallback or self._handed_over >= HANDOVER_PATIENCE \
-            or self._unconfirmed_stops >= STUCK_STOPS
-        if self._fallback:
+        # Both counts only grow, and only while FreqNav flies: once the baseline has taken over, it keeps it.
+        if self._handed_over >= HANDOVER_PATIENCE or self._unconfirmed_stops >= STUCK_STOPS:
             return replace(found, info={**found.info, "flying": "baseline"})
         if obs.prior is not None and obs.prior.distance_m is not None:
             return self._freqnav(obs, confirmed)
@@ -89,8 +85,7 @@ class SearchAssistedPolicy:
         result = self.freqnav.predict(obs)
         if confirmed is not None:
             self._handed_over += 1
-        here = (float(obs.position_ned[0]), float(obs.position_ned[1]))
-        if result.stop_prob > self.stop_threshold and (confirmed is None or math.dist(confirmed, here)
-                                                       > CONFIRM_RADIUS_M):
+        if result.stop_prob > self.stop_threshold and not is_confirmed_at(
+                confirmed, float(obs.position_ned[0]), float(obs.position_ned[1])):
             self._unconfirmed_stops += 1
         return replace(result, info={**result.info, "flying": "freqnav"})

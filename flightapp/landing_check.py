@@ -62,8 +62,14 @@ class ColourLandingCheck:
             "goal_status") == "accepted" else None
 
     def confirms(self, north_m: float, east_m: float) -> bool:
-        c = self._confirmed
-        return c is not None and math.hypot(c[0] - north_m, c[1] - east_m) <= CONFIRM_RADIUS_M
+        return is_confirmed_at(self._confirmed, north_m, east_m)
+
+
+def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float) -> bool:
+    """Whether a confirmed object (north, east; None: none yet) lies within CONFIRM_RADIUS_M of this point."""
+    if confirmed is None:
+        return False
+    return math.hypot(confirmed[0] - north_m, confirmed[1] - east_m) <= CONFIRM_RADIUS_M
 
 
 def make_landing_check(name: str) -> LandingCheck | None:
