@@ -9,13 +9,18 @@ baseline runs on every observation, and who flies is decided per answer:
 
 - the operator gave a rough area: FreqNav, its prior on that area;
 - no area (or only a bearing): the baseline searches, flying its own pattern and inspecting its own
-  candidates, until it has *accepted* one (confirmed in the nadir view); from then on FreqNav flies,
-  its prior on that candidate (a HANDOVER_RADIUS_M area), and approaches, descends and decides when
-  to stop, as it does with an operator's area;
-- the fallback: once FreqNav has asked STUCK_STOPS times to stop where the baseline has confirmed
-  nothing (the landing check refuses those stops), or has flown HANDOVER_PATIENCE answers over a
-  confirmed target without stopping (on held-out categories and colours it often does not take the
-  object for the target), the baseline flies the rest of the mission, its own stop included.
+  candidates, until it has *accepted* one (confirmed in the nadir view);
+- once the baseline has accepted a candidate, FreqNav flies with its prior on it (a HANDOVER_RADIUS_M
+  area, in place of the operator's: the confirmed object is nearer the truth), and approaches,
+  descends and decides when to stop;
+- when FreqNav has asked STUCK_STOPS times to stop while the baseline had confirmed nothing (the
+  landing check refuses those stops; in a traced flight they were 17-26 m off the target, outside the
+  baseline's nadir view), the baseline searches again until it has accepted a candidate, and FreqNav
+  then flies to that one;
+- the fallback: once FreqNav has asked STUCK_STOPS times to stop away from the object the baseline
+  has confirmed, or has flown HANDOVER_PATIENCE answers since the baseline first confirmed a target
+  (on held-out categories and colours it often does not take the object for the target), the
+  baseline flies the rest of the mission, its own stop included.
 
 Each answer's `info["flying"]` says which flew it: "search", "freqnav" or "baseline" (the fallback).
 """
@@ -34,8 +39,8 @@ from mission.spec import RoughTarget, Thresholds, direction_prior
 # another (with 40 m, the training prior's radius, it wandered off: before the fallback below, 37 of 48
 # no-area flights landed on seen 0..47 against 41 of 48 with 10 m; README "Session 20").
 HANDOVER_RADIUS_M = 10.0
-HANDOVER_PATIENCE = 40  # FreqNav answers over a confirmed target (the red-truck mission stops after ~30)
-STUCK_STOPS = 5  # FreqNav stops on what the baseline has not confirmed before the baseline takes over
+HANDOVER_PATIENCE = 40  # FreqNav answers after a confirmation (the red-truck mission stops after ~30)
+STUCK_STOPS = 5  # FreqNav stops on what the baseline has not confirmed before it searches or takes over
 
 
 class SearchAssistedPolicy:
@@ -49,14 +54,15 @@ class SearchAssistedPolicy:
         self.freqnav = freqnav
         self.search = search or ColourBaselinePolicy()
         self.stop_threshold = stop_threshold  # what counts as FreqNav asking to stop (the mission's default)
-        self._handed_over = 0  # answers FreqNav has flown over a target the baseline confirmed
-        self._unconfirmed_stops = 0
+        self._handed_over = 0  # answers FreqNav has flown since the baseline first confirmed a target
+        self._stops_unseen = 0  # FreqNav's stop requests while the baseline had confirmed nothing
+        self._stops_elsewhere = 0  # ... away from the object the baseline had confirmed
         self.flown: Counter[str] = Counter()  # answers this episode, by who flew them (for evaluation)
 
     def reset(self, instruction: str) -> None:
         self.freqnav.reset(instruction)
         self.search.reset(instruction)
-        self._handed_over = self._unconfirmed_stops = 0
+        self._handed_over = self._stops_unseen = self._stops_elsewhere = 0
         self.flown = Counter()
 
     def predict(self, obs: Observation) -> PolicyResult:
@@ -69,23 +75,31 @@ class SearchAssistedPolicy:
         goal = found.info.get("goal_ne")
         confirmed = None if goal is None or found.info.get("goal_status") != "accepted" else (
             float(goal[0]), float(goal[1]))
-        # Both counts only grow, and only while FreqNav flies: once the baseline has taken over, it keeps it.
-        if self._handed_over >= HANDOVER_PATIENCE or self._unconfirmed_stops >= STUCK_STOPS:
+        # Both only grow while FreqNav flies: once the baseline has taken over, it keeps it.
+        if self._handed_over >= HANDOVER_PATIENCE or self._stops_elsewhere >= STUCK_STOPS:
             return replace(found, info={**found.info, "flying": "baseline"})
-        if obs.prior is not None and obs.prior.distance_m is not None:
-            return self._freqnav(obs, confirmed)
+        if self._stops_unseen >= STUCK_STOPS:
+            if confirmed is None:  # the baseline looks for the target until it has confirmed one
+                return replace(found, stop_prob=0.0, info={**found.info, "flying": "search"})
+            self._stops_unseen = 0
         if confirmed is not None:
             area = RoughTarget(north_m=confirmed[0], east_m=confirmed[1], radius_m=HANDOVER_RADIUS_M)
             prior = direction_prior(float(obs.position_ned[0]), float(obs.position_ned[1]), obs.yaw_rad, area)
             return self._freqnav(replace(obs, prior=prior), confirmed)
+        if obs.prior is not None and obs.prior.distance_m is not None:
+            return self._freqnav(obs, confirmed)
         # The baseline never stops before it has accepted a candidate; said here, not relied on.
         return replace(found, stop_prob=0.0, info={**found.info, "flying": "search"})
 
     def _freqnav(self, obs: Observation, confirmed: tuple[float, float] | None) -> PolicyResult:
         result = self.freqnav.predict(obs)
-        if confirmed is not None:
+        # From the first confirmation on every answer counts: the baseline's acceptance can lapse while
+        # FreqNav flies low beside the object, and FreqNav then hovered there to the horizon.
+        if confirmed is not None or self._handed_over:
             self._handed_over += 1
-        if result.stop_prob > self.stop_threshold and not is_confirmed_at(
-                confirmed, float(obs.position_ned[0]), float(obs.position_ned[1])):
-            self._unconfirmed_stops += 1
+        if result.stop_prob > self.stop_threshold:
+            if confirmed is None:
+                self._stops_unseen += 1
+            elif not is_confirmed_at(confirmed, float(obs.position_ned[0]), float(obs.position_ned[1])):
+                self._stops_elsewhere += 1
         return replace(result, info={**result.info, "flying": "freqnav"})

@@ -7,6 +7,7 @@ import contextlib
 import io
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -113,10 +114,52 @@ def test_when_freqnav_does_not_stop_on_the_confirmed_target_the_baseline_lands_o
     assert set(flying[first + HANDOVER_PATIENCE:]) == {"baseline"} and miss_m < 5.0
 
 
-def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_takes_over(tmp_path: Path) -> None:
+def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_finds_the_target_for_it(
+        tmp_path: Path) -> None:
     area = RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)  # given: FreqNav flies from the start
     spec = MissionSpec("land on the red truck", rough_target=area, timeouts=Timeouts(max_steps=150))
     flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.9)), spec, tmp_path)
-    # Its stops over the start are refused; after STUCK_STOPS of them the baseline flies, and lands.
-    assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and set(flying[STUCK_STOPS:]) == {"baseline"}
-    assert miss_m < 5.0
+    # Its stops over the start are refused; after STUCK_STOPS of them the baseline searches until it has
+    # confirmed the truck, then FreqNav flies again (hovering there) and its stop lands on the truck.
+    searched = flying.index("freqnav", STUCK_STOPS) - STUCK_STOPS
+    assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and searched > 0
+    assert set(flying[STUCK_STOPS:STUCK_STOPS + searched]) == {"search"}
+    assert flying[STUCK_STOPS + searched:] == ["freqnav"] and miss_m < 8.0
+
+
+class ScriptedSearch:
+    """A baseline that has accepted a candidate 30 m north of the start for its first `accepted`
+    answers (None: always), and then only still sees it, unverified (as when FreqNav flies low beside it)."""
+
+    def __init__(self, accepted: int | None) -> None:
+        self.accepted = accepted
+        self.calls = 0
+
+    def reset(self, instruction: str) -> None:
+        self.calls = 0
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        self.calls += 1
+        status = "accepted" if self.accepted is None or self.calls <= self.accepted else "unverified"
+        return PolicyResult(Waypoint(0.0, 0.0, 0.0), 0.0, True,
+                            info={"goal_ne": [30.0, 0.0], "goal_status": status})
+
+
+def _answers(policy: SearchAssistedPolicy, n: int) -> list[str]:
+    policy.reset("land on the red truck")
+    obs = _start_observation(RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0))
+    return [policy.predict(replace(obs, step=i)).info["flying"] for i in range(n)]
+
+
+def test_after_a_confirmation_every_freqnav_answer_counts_toward_the_fallback() -> None:
+    policy = SearchAssistedPolicy(Scripted(0.0), search=ScriptedSearch(accepted=1))  # type: ignore[arg-type]
+    # The acceptance lapsed after one answer; FreqNav still gets only HANDOVER_PATIENCE answers in all.
+    assert _answers(policy, HANDOVER_PATIENCE + 3) == ["freqnav"] * HANDOVER_PATIENCE + ["baseline"] * 3
+    assert policy.flown == {"freqnav": HANDOVER_PATIENCE, "baseline": 3}
+
+
+def test_stops_away_from_the_confirmed_object_hand_the_flight_to_the_baseline() -> None:
+    # FreqNav hovers over the start asking to stop, 30 m from what the baseline confirmed: after
+    # STUCK_STOPS of them the baseline flies the rest (it does not search: it has its target).
+    policy = SearchAssistedPolicy(Scripted(0.9), search=ScriptedSearch(accepted=None))  # type: ignore[arg-type]
+    assert _answers(policy, STUCK_STOPS + 3) == ["freqnav"] * STUCK_STOPS + ["baseline"] * 3
