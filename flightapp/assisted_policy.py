@@ -54,7 +54,7 @@ class SearchAssistedPolicy:
         self.freqnav = freqnav
         self.search = search or ColourBaselinePolicy()
         self.stop_threshold = stop_threshold  # what counts as FreqNav asking to stop (the mission's default)
-        self._handed_over = 0  # answers FreqNav has flown since the baseline first confirmed a target
+        self._since_confirmed = 0  # answers FreqNav has flown since the baseline first confirmed a target
         self._stops_unseen = 0  # FreqNav's stop requests while the baseline had confirmed nothing
         self._stops_elsewhere = 0  # ... away from the object the baseline had confirmed
         self.flown: Counter[str] = Counter()  # answers this episode, by who flew them (for evaluation)
@@ -62,7 +62,7 @@ class SearchAssistedPolicy:
     def reset(self, instruction: str) -> None:
         self.freqnav.reset(instruction)
         self.search.reset(instruction)
-        self._handed_over = self._stops_unseen = self._stops_elsewhere = 0
+        self._since_confirmed = self._stops_unseen = self._stops_elsewhere = 0
         self.flown = Counter()
 
     def predict(self, obs: Observation) -> PolicyResult:
@@ -76,7 +76,7 @@ class SearchAssistedPolicy:
         confirmed = None if goal is None or found.info.get("goal_status") != "accepted" else (
             float(goal[0]), float(goal[1]))
         # Both only grow while FreqNav flies: once the baseline has taken over, it keeps it.
-        if self._handed_over >= HANDOVER_PATIENCE or self._stops_elsewhere >= STUCK_STOPS:
+        if self._since_confirmed >= HANDOVER_PATIENCE or self._stops_elsewhere >= STUCK_STOPS:
             return replace(found, info={**found.info, "flying": "baseline"})
         if self._stops_unseen >= STUCK_STOPS:
             if confirmed is None:  # the baseline looks for the target until it has confirmed one
@@ -87,7 +87,7 @@ class SearchAssistedPolicy:
             prior = direction_prior(float(obs.position_ned[0]), float(obs.position_ned[1]), obs.yaw_rad, area)
             return self._freqnav(replace(obs, prior=prior), confirmed)
         if obs.prior is not None and obs.prior.distance_m is not None:
-            return self._freqnav(obs, confirmed)
+            return self._freqnav(obs, None)
         # The baseline never stops before it has accepted a candidate; said here, not relied on.
         return replace(found, stop_prob=0.0, info={**found.info, "flying": "search"})
 
@@ -95,8 +95,8 @@ class SearchAssistedPolicy:
         result = self.freqnav.predict(obs)
         # From the first confirmation on every answer counts: the baseline's acceptance can lapse while
         # FreqNav flies low beside the object, and FreqNav then hovered there to the horizon.
-        if confirmed is not None or self._handed_over:
-            self._handed_over += 1
+        if confirmed is not None or self._since_confirmed:
+            self._since_confirmed += 1
         if result.stop_prob > self.stop_threshold:
             if confirmed is None:
                 self._stops_unseen += 1
