@@ -78,17 +78,15 @@ class SearchAssistedPolicy:
         # Both only grow while FreqNav flies: once the baseline has taken over, it keeps it.
         if self._since_confirmed >= HANDOVER_PATIENCE or self._stops_elsewhere >= STUCK_STOPS:
             return replace(found, info={**found.info, "flying": "baseline"})
-        if self._stops_unseen >= STUCK_STOPS:
-            if confirmed is None:  # the baseline looks for the target until it has confirmed one
-                return replace(found, stop_prob=0.0, info={**found.info, "flying": "search"})
-            self._stops_unseen = 0
         if confirmed is not None:
+            if self._stops_unseen >= STUCK_STOPS:
+                self._stops_unseen = 0  # the search FreqNav's refused stops started has found something
             area = RoughTarget(north_m=confirmed[0], east_m=confirmed[1], radius_m=HANDOVER_RADIUS_M)
             prior = direction_prior(float(obs.position_ned[0]), float(obs.position_ned[1]), obs.yaw_rad, area)
             return self._freqnav(replace(obs, prior=prior), confirmed)
-        if obs.prior is not None and obs.prior.distance_m is not None:
+        if obs.prior is not None and obs.prior.distance_m is not None and self._stops_unseen < STUCK_STOPS:
             return self._freqnav(obs, None)
-        # The baseline never stops before it has accepted a candidate; said here, not relied on.
+        # The baseline searches; it never stops before it has accepted a candidate (said here, not relied on).
         return replace(found, stop_prob=0.0, info={**found.info, "flying": "search"})
 
     def _freqnav(self, obs: Observation, confirmed: tuple[float, float] | None) -> PolicyResult:

@@ -1,4 +1,4 @@
-"""FreqNav with the baseline's search (flightapp/assisted_policy.py), in the simulator."""
+"""FreqNav with the baseline's search (flightapp/assisted_policy.py): in the simulator and with scripted parts."""
 
 from __future__ import annotations
 
@@ -161,5 +161,6 @@ def test_after_a_confirmation_every_freqnav_answer_counts_toward_the_fallback() 
 def test_stops_away_from_the_confirmed_object_hand_the_flight_to_the_baseline() -> None:
     # FreqNav hovers over the start asking to stop, 30 m from what the baseline confirmed: after
     # STUCK_STOPS of them the baseline flies the rest (it does not search: it has its target).
-    policy = SearchAssistedPolicy(Scripted(0.9), search=ScriptedSearch(accepted=None))  # type: ignore[arg-type]
+    search = ScriptedSearch(accepted=None)
+    policy = SearchAssistedPolicy(Scripted(0.9), search=search)  # type: ignore[arg-type]
     assert _answers(policy, STUCK_STOPS + 3) == ["freqnav"] * STUCK_STOPS + ["baseline"] * 3
