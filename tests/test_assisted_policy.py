@@ -1,4 +1,4 @@
-"""FreqNav with the baseline's search (flightapp/assisted_policy.py): in the simulator and with scripted parts."""
+"""FreqNav with the baseline's search (flightapp/assisted_policy.py), in the simulator and scripted."""
 
 from __future__ import annotations
 
