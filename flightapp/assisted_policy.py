@@ -30,7 +30,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import replace
 
-from flightapp.baseline_policy import ColourBaselinePolicy
+from flightapp.baseline_policy import ColourBaselinePolicy, accepted_goal
 from flightapp.landing_check import is_confirmed_at
 from flightapp.policy import Observation, Policy, PolicyResult
 from mission.spec import RoughTarget, Thresholds, direction_prior
@@ -72,9 +72,7 @@ class SearchAssistedPolicy:
 
     def _predict(self, obs: Observation) -> PolicyResult:
         found = self.search.predict(obs)
-        goal = found.info.get("goal_ne")
-        confirmed = None if goal is None or found.info.get("goal_status") != "accepted" else (
-            float(goal[0]), float(goal[1]))
+        confirmed = accepted_goal(found.info)
         # Both only grow while FreqNav flies: once the baseline has taken over, it keeps it.
         if self._since_confirmed >= HANDOVER_PATIENCE or self._stops_elsewhere >= STUCK_STOPS:
             return replace(found, info={**found.info, "flying": "baseline"})

@@ -96,6 +96,14 @@ ACCEL_M_S2 = 1.5  # ... and rise this much  # over a candidate this many steps w
 _GREYS = ("white", "silver")
 
 
+def accepted_goal(info: dict[str, Any]) -> tuple[float, float] | None:
+    """The (north, east) of the candidate a baseline answer's info says it has accepted, or None."""
+    goal = info.get("goal_ne")
+    if goal is None or info.get("goal_status") != "accepted":
+        return None
+    return float(goal[0]), float(goal[1])
+
+
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 

@@ -18,7 +18,7 @@ import math
 from dataclasses import replace
 from typing import Protocol
 
-from flightapp.baseline_policy import ColourBaselinePolicy
+from flightapp.baseline_policy import ColourBaselinePolicy, accepted_goal
 from flightapp.policy import Observation
 
 LANDING_CHECKS = ("colour", "none")
@@ -56,10 +56,7 @@ class ColourLandingCheck:
         # The baseline would pull its choice of candidate toward the prior's area; during a search that
         # area is only the pattern's next point, so it is shown no prior (a compass word in the
         # instruction it reads itself).
-        info = self._baseline.predict(replace(obs, prior=None)).info
-        goal = info.get("goal_ne")
-        self._confirmed = (float(goal[0]), float(goal[1])) if goal is not None and info.get(
-            "goal_status") == "accepted" else None
+        self._confirmed = accepted_goal(self._baseline.predict(replace(obs, prior=None)).info)
 
     def confirms(self, north_m: float, east_m: float) -> bool:
         return is_confirmed_at(self._confirmed, north_m, east_m)
