@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="flightapp bench", description=__doc__)
+    p = ArgumentParser(prog="flightapp bench", description=__doc__)
     p.add_argument("what", choices=["camera", "policy", "remote"], help="which benchmark")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--frames", type=int, default=400, help="camera: frames per view")

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 from flightapp.evaluate import MAX_EVAL_EPISODES, SPLIT_SEED_BASE
 from flightapp.workers import share_cores
@@ -324,7 +325,7 @@ def _bar(total: int):  # type: ignore[no-untyped-def]
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="flightapp collect", description=__doc__,
+    p = ArgumentParser(prog="flightapp collect", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="data/seen", help="dataset directory (shards are appended)")
     p.add_argument("--split", default="seen", choices=list(COLLECT_SEED_BASE),

@@ -7,7 +7,6 @@ Episodes run in parallel worker processes.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import math
@@ -18,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 from flightapp.landing_check import LANDING_CHECKS
 from flightapp.workers import share_cores
@@ -201,7 +201,7 @@ def format_table(report: dict[str, Any]) -> str:
 def main(argv: list[str]) -> int:
     from sim.scenario import SPLITS
 
-    p = argparse.ArgumentParser(prog="flightapp eval", description=__doc__)
+    p = ArgumentParser(prog="flightapp eval", description=__doc__)
     p.add_argument("--split", default="seen", choices=list(SPLITS),
                    help="wide, broad: the training-only vocabularies (sim/scenario.py), to check what was learnt")
     p.add_argument("--episodes", type=int, default=20)

@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 from flightapp.policy import Observation, PolicyResult, PolicyUnavailable
 from mission.action import Waypoint
@@ -418,7 +419,7 @@ def format_table(outcomes: list[FaultOutcome]) -> str:
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="flightapp faults", description=__doc__,
+    p = ArgumentParser(prog="flightapp faults", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--json", metavar="FILE", help="also write the outcomes as JSON")
     p.add_argument("--only", nargs="+", metavar="FAULT", help="run only these cases")

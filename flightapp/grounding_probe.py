@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 
 
@@ -103,7 +104,7 @@ def _mean(parts: list[tuple[int, HeadRates]]) -> HeadRates:
 def main(argv: list[str]) -> int:
     from flightapp.policies import SHIPPED_CHECKPOINTS
 
-    p = argparse.ArgumentParser(prog="flightapp probe", description=__doc__,
+    p = ArgumentParser(prog="flightapp probe", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINTS["freqnav"]),
                    help="FreqNav checkpoint directory (default: the shipped routed one)")

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="flightapp log", description=__doc__)
+    p = ArgumentParser(prog="flightapp log", description=__doc__)
     sub = p.add_subparsers(dest="action", required=True)
     info = sub.add_parser("info", help="topics, message counts, finalised or truncated")
     info.add_argument("file")

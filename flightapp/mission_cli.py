@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 from flightapp.landing_check import LANDING_CHECKS, make_landing_check
 from flightapp.runner import MissionResult, MissionRunner, OperatorInbox, RunnerConfig
@@ -29,7 +30,7 @@ URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcpin://", "tcpout://", "tcp:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flightapp mission", description=__doc__,
+    p = ArgumentParser(prog="flightapp mission", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("instruction", help='what to land on, e.g. "land on the red truck"')
     p.add_argument("--connect", metavar="URL", help="fly an external vehicle, e.g. udpin://0.0.0.0:14540")

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from flightapp import wire
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 from flightapp.net import is_loopback
 from flightapp.policy import Observation, PolicyResult
@@ -370,7 +371,7 @@ def _result_fields(res: PolicyResult, want_heatmap: bool) -> dict[str, Any]:
 
 # -- CLI ------------------------------------------------------------------------------------------
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="flightapp serve", description=__doc__,
+    p = ArgumentParser(prog="flightapp serve", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; others need --token)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT)

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 
 __all__ = ["LoggedStep", "compare", "load_policy_arg", "load_steps", "main"]
@@ -304,7 +305,7 @@ def format_report(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="flightapp replay", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("file", help="mission log (.mcap)")

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 
 __all__ = ["SUCCESS_RADIUS_M", "FlightData", "format_summary", "load", "main", "summarise", "summarise_data"]
@@ -481,7 +482,7 @@ def format_summary(s: dict[str, Any]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="flightapp review", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("file", help="mission log (.mcap), finalised or truncated")

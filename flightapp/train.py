@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
 
 
@@ -511,7 +512,7 @@ def _bar(total: int, initial: int, desc: str, enabled: bool):  # type: ignore[no
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="flightapp train", description=__doc__,
+    p = ArgumentParser(prog="flightapp train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", default=["data/seen"], help="dataset directories from flightapp collect")
     p.add_argument("--init", help="fine-tune from this checkpoint (its config, e.g. routed, is kept)")

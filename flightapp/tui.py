@@ -14,7 +14,6 @@ It reads from a *source*: :class:`LocalSource` (a runner in this process, for
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import contextlib
 from typing import Any, ClassVar, Protocol
@@ -27,6 +26,7 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Footer, Header, RichLog, Static
 
+from flightapp.arguments import ArgumentParser
 from flightapp.monitor_link import DEFAULT_PORT, MonitorClient, _ImageCache, build_snapshot, decode_thumbnail
 
 __all__ = [
@@ -386,7 +386,7 @@ def run_monitor(port: int, host: str = "127.0.0.1") -> None:
 
 def monitor_main(argv: list[str]) -> int:
     """``flightapp monitor [--port P]``."""
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="flightapp monitor",
         description="attach the dashboard to a running mission (started with a monitor port) over loopback",
     )

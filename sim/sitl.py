@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from flightapp.arguments import ArgumentParser
 from sim.control_port import ControlPort
 from sim.mavlink_endpoint import MavlinkEndpoint
 from sim.scenario import Scenario, default_scenario, load_scenario
@@ -198,7 +199,7 @@ class SitlThread:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flightapp sim", description="Run the simulated PX4-like vehicle (SITL).")
+    p = ArgumentParser(prog="flightapp sim", description="Run the simulated PX4-like vehicle (SITL).")
     p.add_argument("--scenario", type=Path, default=None, help="scenario file (start pose, home, faults)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time multiplier (default 1)")
     p.add_argument("--host", default="127.0.0.1", help="host MAVSDK listens on (default 127.0.0.1)")

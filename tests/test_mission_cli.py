@@ -35,6 +35,22 @@ def test_empty_or_targetless_instruction(instruction: str, tmp_path: Path) -> No
     assert_one_line_error(flightapp("mission", instruction, "--lockstep", "--log-dir", str(tmp_path)), "instruction")
 
 
+@pytest.mark.parametrize("argv, needle", [
+    (("mission",), "instruction"),
+    (("mission", "land on the red truck", "--speed", "fast"), "--speed"),
+    (("eval", "--split", "nope"), "--split"),
+    (("train", "--bogus"), "--bogus"),
+    (("sim", "--bogus"), "--bogus"),
+    (("bench", "nope"), "nope"),
+    (("serve", "--port", "x"), "--port"),
+    (("review",), "file"),
+])
+def test_bad_arguments_give_one_line_and_point_at_help(argv: tuple[str, ...], needle: str) -> None:
+    # argparse's own error prints the whole usage block first; ours is one line naming --help.
+    proc = flightapp(*argv)
+    assert_one_line_error(proc, needle, f"flightapp {argv[0]} --help")
+
+
 def test_unknown_scenario_file(tmp_path: Path) -> None:
     proc = flightapp("mission", "land on the red truck", "--scenario", str(tmp_path / "nope.json"))
     assert_one_line_error(proc, "nope.json")
