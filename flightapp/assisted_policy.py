@@ -1,11 +1,12 @@
 """FreqNav with the colour baseline beside it ("freqnav-assisted"): the `flightapp mission` default.
 
-FreqNav was trained to find its target inside the area the direction prior points at, and it sees
-a target only at short range. Given no area (an operator who types only "land on the red truck"), it
-flies mission/search.py's pattern and finds the target in about 6 of 10 flights (README, "Session
-19"). The colour baseline (flightapp/baseline_policy.py) searches better: its front-view colour
-detection reaches ~200 m, and its nadir size check verifies each candidate it flies over. So the
-baseline runs on every observation, and who flies is decided per answer:
+FreqNav was trained to find its target inside the area the direction prior points at, and it sees a
+target only at short range. Given no area (an operator who types only "land on the red truck"), it
+flies mission/search.py's pattern and finds the target in about 6 of 10 flights
+(docs/experiments.md, "Session 19"). The colour baseline (flightapp/baseline_policy.py) searches
+better: its front-view colour detection reaches ~200 m, and its nadir size check verifies each
+candidate it flies over. So the baseline runs on every observation, and who flies is decided per
+answer:
 
 - the operator gave a rough area: FreqNav, its prior on that area;
 - no area (or only a bearing): the baseline searches, flying its own pattern and inspecting its own
@@ -37,7 +38,7 @@ from mission.spec import RoughTarget, Thresholds, direction_prior
 
 # A small area: the candidate is confirmed, so FreqNav should land on it, not look around it for
 # another (with 40 m, the training prior's radius, it wandered off: before the fallback below, 37 of 48
-# no-area flights landed on seen 0..47 against 41 of 48 with 10 m; README "Session 20").
+# no-area flights landed on seen 0..47 against 41 of 48 with 10 m; docs/experiments.md, "Session 20").
 HANDOVER_RADIUS_M = 10.0
 HANDOVER_PATIENCE = 40  # FreqNav answers after a confirmation (the red-truck mission stops after ~30)
 STUCK_STOPS = 5  # FreqNav stops on what the baseline has not confirmed before it searches or takes over
