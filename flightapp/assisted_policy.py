@@ -13,7 +13,10 @@ answer:
   candidates, until it has *accepted* one (confirmed in the nadir view);
 - once the baseline has accepted a candidate, FreqNav flies with its prior on it (a HANDOVER_RADIUS_M
   area, in place of the operator's: the confirmed object is nearer the truth), and approaches,
-  descends and decides when to stop;
+  descends and decides when to stop; but where the vehicle is already within DESCENT_RADIUS_M of
+  the confirmed object and above DESCENT_HANDOVER_ALT_M (the baseline usually confirms from overhead
+  at the search height), the baseline's own descent brings it down first ("descent", its stop
+  withheld), and FreqNav decides from there;
 - when FreqNav has asked STUCK_STOPS times to stop while the baseline had confirmed nothing (the
   landing check refuses those stops; in a traced flight they were 17-26 m off the target, outside the
   baseline's nadir view), the baseline searches again until it has accepted a candidate, and FreqNav
@@ -23,15 +26,17 @@ answer:
   (on held-out categories and colours it often does not take the object for the target), the
   baseline flies the rest of the mission, its own stop included.
 
-Each answer's `info["flying"]` says which flew it: "search", "freqnav" or "baseline" (the fallback).
+Each answer's `info["flying"]` says which flew it: "search", "descent", "freqnav" or "baseline" (the
+fallback).
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import replace
 
-from flightapp.baseline_policy import ColourBaselinePolicy, accepted_goal
+from flightapp.baseline_policy import DESCENT_RADIUS_M, FINAL_ALT_M, ColourBaselinePolicy, accepted_goal
 from flightapp.landing_check import is_confirmed_at
 from flightapp.policy import Observation, Policy, PolicyResult
 from mission.spec import RoughTarget, Thresholds, direction_prior
@@ -41,6 +46,11 @@ from mission.spec import RoughTarget, Thresholds, direction_prior
 # no-area flights landed on seen 0..47 against 41 of 48 with 10 m; docs/experiments.md, "Session 20").
 HANDOVER_RADIUS_M = 10.0
 HANDOVER_PATIENCE = 40  # FreqNav answers after a confirmation (the red-truck mission stops after ~30)
+# Handed the flight 25 m over a confirmed object, FreqNav flew off and came back (a traced
+# unseen-object flight: 38 m out, 20 answers to its stop), a state its demonstrations, always
+# descending on the approach, hardly show; from a few metres over the baseline's final height it
+# mostly stops within 1-3 answers (docs/experiments.md, "Session 22").
+DESCENT_HANDOVER_ALT_M = FINAL_ALT_M + 2.0
 STUCK_STOPS = 5  # FreqNav stops on what the baseline has not confirmed before it searches or takes over
 
 
@@ -80,8 +90,12 @@ class SearchAssistedPolicy:
         if confirmed is not None:
             if self._stops_unseen >= STUCK_STOPS:
                 self._stops_unseen = 0  # the search FreqNav's refused stops started has found something
+            north, east = float(obs.position_ned[0]), float(obs.position_ned[1])
+            off_m = math.hypot(confirmed[0] - north, confirmed[1] - east)
+            if off_m <= DESCENT_RADIUS_M and obs.altitude_m > DESCENT_HANDOVER_ALT_M:
+                return replace(found, stop_prob=0.0, info={**found.info, "flying": "descent"})
             area = RoughTarget(north_m=confirmed[0], east_m=confirmed[1], radius_m=HANDOVER_RADIUS_M)
-            prior = direction_prior(float(obs.position_ned[0]), float(obs.position_ned[1]), obs.yaw_rad, area)
+            prior = direction_prior(north, east, obs.yaw_rad, area)
             return self._freqnav(replace(obs, prior=prior), confirmed)
         if obs.prior is not None and obs.prior.distance_m is not None and self._stops_unseen < STUCK_STOPS:
             return self._freqnav(obs, None)

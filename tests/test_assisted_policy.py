@@ -13,7 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from flightapp import mission_cli
-from flightapp.assisted_policy import HANDOVER_PATIENCE, STUCK_STOPS, SearchAssistedPolicy
+from flightapp.assisted_policy import (
+    DESCENT_HANDOVER_ALT_M,
+    HANDOVER_PATIENCE,
+    STUCK_STOPS,
+    SearchAssistedPolicy,
+)
 from flightapp.cameras import SimCameraSource
 from flightapp.inprocess_vehicle import InProcessVehicle
 from flightapp.landing_check import make_landing_check
@@ -61,8 +66,9 @@ def test_the_default_mission_searches_without_an_area_then_freqnav_lands_on_the_
     assert all(a["policy"] == "freqnav-assisted" for a in answers)  # the default policy
     flying = [a["info"]["flying"] for a in answers]
     handover = flying.index("freqnav")
-    # The baseline searched first; from its confirmation on FreqNav flew, and its stop is the one that landed.
-    assert handover > 0 and set(flying[:handover]) == {"search"}, flying
+    # The baseline searched first (and brought the vehicle down over the truck once it had confirmed it
+    # from above); from then on FreqNav flew, and its stop is the one that landed.
+    assert handover > 0 and flying[0] == "search" and set(flying[:handover]) <= {"search", "descent"}, flying
     assert answers[-1]["info"]["flying"] == "freqnav" and answers[-1]["stop_prob"] > 0.5
 
 
@@ -120,10 +126,11 @@ def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_finds
     spec = MissionSpec("land on the red truck", rough_target=area, timeouts=Timeouts(max_steps=150))
     flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.9)), spec, tmp_path)
     # Its stops over the start are refused; after STUCK_STOPS of them the baseline searches until it has
-    # confirmed the truck, then FreqNav flies again (hovering there) and its stop lands on the truck.
+    # confirmed the truck (and descends over it), then FreqNav flies again and its stop lands on the truck.
     searched = flying.index("freqnav", STUCK_STOPS) - STUCK_STOPS
     assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and searched > 0
-    assert set(flying[STUCK_STOPS:STUCK_STOPS + searched]) == {"search"}
+    assert flying[STUCK_STOPS] == "search"
+    assert set(flying[STUCK_STOPS:STUCK_STOPS + searched]) <= {"search", "descent"}
     assert flying[STUCK_STOPS + searched:] == ["freqnav"] and miss_m < 8.0
 
 
@@ -131,8 +138,9 @@ class ScriptedSearch:
     """A baseline that has accepted a candidate 30 m north of the start for its first `accepted`
     answers (None: always), and then only still sees it, unverified (as when FreqNav flies low beside it)."""
 
-    def __init__(self, accepted: int | None) -> None:
+    def __init__(self, accepted: int | None, goal_ne: tuple[float, float] = (30.0, 0.0)) -> None:
         self.accepted = accepted
+        self.goal_ne = goal_ne
         self.calls = 0
 
     def reset(self, instruction: str) -> None:
@@ -141,8 +149,8 @@ class ScriptedSearch:
     def predict(self, obs: Observation) -> PolicyResult:
         self.calls += 1
         status = "accepted" if self.accepted is None or self.calls <= self.accepted else "unverified"
-        return PolicyResult(Waypoint(0.0, 0.0, 0.0), 0.0, True,
-                            info={"goal_ne": [30.0, 0.0], "goal_status": status})
+        return PolicyResult(Waypoint(1.0, -1.5, 0.0), 0.9, True,
+                            info={"goal_ne": list(self.goal_ne), "goal_status": status})
 
 
 def _answers(policy: SearchAssistedPolicy, n: int) -> list[str]:
@@ -164,3 +172,23 @@ def test_stops_away_from_the_confirmed_object_hand_the_flight_to_the_baseline() 
     search = ScriptedSearch(accepted=None)
     policy = SearchAssistedPolicy(Scripted(0.9), search=search)  # type: ignore[arg-type]
     assert _answers(policy, STUCK_STOPS + 3) == ["freqnav"] * STUCK_STOPS + ["baseline"] * 3
+
+
+def test_over_a_confirmed_object_the_baseline_brings_the_vehicle_down_before_freqnav_decides() -> None:
+    # The baseline has confirmed an object 3 m from the vehicle, which is 25 m up: the baseline's own
+    # descent flies (its stop withheld), and FreqNav answers once the vehicle is at the handover height.
+    search = ScriptedSearch(accepted=None, goal_ne=(3.0, 0.0))
+    policy = SearchAssistedPolicy(Scripted(0.9), search=search)  # type: ignore[arg-type]
+    policy.reset("land on the red truck")
+    high = _start_observation(None)
+    descent = policy.predict(high)
+    assert descent.info["flying"] == "descent" and descent.stop_prob == 0.0
+    assert descent.waypoint == Waypoint(1.0, -1.5, 0.0)  # the baseline's own waypoint
+    low = replace(high, step=1, altitude_m=DESCENT_HANDOVER_ALT_M - 0.5,
+                  position_ned=np.array([0.0, 0.0, -(DESCENT_HANDOVER_ALT_M - 0.5)]))
+    answer = policy.predict(low)
+    assert answer.info["flying"] == "freqnav" and answer.stop_prob == 0.9
+    # Far from the confirmed object, FreqNav flies at any height (its prior on the object).
+    far = SearchAssistedPolicy(Scripted(0.0), search=ScriptedSearch(accepted=None))  # type: ignore[arg-type]
+    far.reset("land on the red truck")
+    assert far.predict(high).info["flying"] == "freqnav"
