@@ -68,7 +68,9 @@ def test_the_default_mission_searches_without_an_area_then_freqnav_lands_on_the_
     handover = flying.index("freqnav")
     # The baseline searched first (and brought the vehicle down over the truck once it had confirmed it
     # from above); from then on FreqNav flew, and its stop is the one that landed.
-    assert handover > 0 and flying[0] == "search" and set(flying[:handover]) <= {"search", "descent"}, flying
+    searched = flying.index("descent") if "descent" in flying[:handover] else handover
+    assert searched > 0, flying
+    assert flying[:handover] == ["search"] * searched + ["descent"] * (handover - searched), flying
     assert answers[-1]["info"]["flying"] == "freqnav" and answers[-1]["stop_prob"] > 0.5
 
 
@@ -127,11 +129,11 @@ def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_finds
     flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.9)), spec, tmp_path)
     # Its stops over the start are refused; after STUCK_STOPS of them the baseline searches until it has
     # confirmed the truck (and descends over it), then FreqNav flies again and its stop lands on the truck.
-    searched = flying.index("freqnav", STUCK_STOPS) - STUCK_STOPS
-    assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and searched > 0
-    assert flying[STUCK_STOPS] == "search"
-    assert set(flying[STUCK_STOPS:STUCK_STOPS + searched]) <= {"search", "descent"}
-    assert flying[STUCK_STOPS + searched:] == ["freqnav"] and miss_m < 8.0
+    back = flying.index("freqnav", STUCK_STOPS)
+    searched = flying.index("descent", STUCK_STOPS) if "descent" in flying[:back] else back
+    assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and searched > STUCK_STOPS
+    assert flying[STUCK_STOPS:back] == ["search"] * (searched - STUCK_STOPS) + ["descent"] * (back - searched)
+    assert flying[back:] == ["freqnav"] and miss_m < 8.0
 
 
 class ScriptedSearch:
