@@ -214,6 +214,8 @@ def build_snapshot(
                     "confidence": _num(result.confidence, 3),
                     "bank": result.bank,
                     "waypoint": {"dx": _num(wp.dx, 2), "dz": _num(wp.dz, 2), "dyaw": _num(wp.dyaw, 3)},
+                    # freqnav-assisted: who flew this answer (search, descent, freqnav, baseline)
+                    "flying": result.info.get("flying") if isinstance(result.info, dict) else None,
                 }
             )
             remote = result.info.get("remote") if isinstance(result.info, dict) else None

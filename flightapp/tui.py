@@ -1,11 +1,11 @@
 """The mission monitor: a Textual dashboard for a mission in flight.
 
-Shows the mission phase and its history, the instruction, position/altitude/speed/heading,
-battery, the current setpoint and its envelope verdict, policy latency and stop probability, the
-chosen frequency bank, small live front/down camera views (half-block text, the grounding heatmap
-blended in) and an event log. Keys: h hold, r resume, l land, t take over (the app stops
-commanding at once: the runner leaves its setpoint loop within one tick and hands over), q quit
-the monitor (the mission itself carries on).
+Shows the mission phase and its history, the instruction, position/altitude/speed/heading, battery,
+the current setpoint and its envelope verdict, policy latency and stop probability, the chosen
+frequency bank (and, with the default policy, who is flying), small live front/down camera views
+(half-block text, the grounding heatmap blended in) and an event log. Keys: h hold, r resume, l
+land, t take over (the app stops commanding at once: the runner leaves its setpoint loop within one
+tick and hands over), q quit the monitor (the mission itself carries on).
 
 It reads from a *source*: :class:`LocalSource` (a runner in this process, for
 ``flightapp mission ... --tui``; see :func:`fly_with_monitor`) or :class:`RemoteSource` (a
@@ -236,6 +236,9 @@ def policy_text(snap: dict[str, Any] | None) -> Text:
     t.append(f"   grounded {p.get('grounded')}   conf {_v(p.get('confidence'), '{:.2f}')}\n")
     t.append("bank      ", "grey70")
     t.append(f"{'--' if p.get('bank') is None else p.get('bank')}")
+    if p.get("flying"):
+        t.append("   flying ", "grey70")
+        t.append(str(p["flying"]), "bold")
     wp = p.get("waypoint")
     if wp:
         t.append(f"   waypoint dx {_v(wp['dx'])} dz {_v(wp['dz'])} dyaw {_v(wp['dyaw'], '{:.2f}')}")

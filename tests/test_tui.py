@@ -15,22 +15,23 @@ from flightapp.mission_cli import _sim_vehicle, _with_scenario_prior
 from flightapp.monitor_link import MonitorClient, MonitorServer, decode_thumbnail
 from flightapp.policies import make_policy
 from flightapp.runner import MissionRunner, OperatorInbox
-from flightapp.tui import LocalSource, MissionMonitor, RemoteSource, image_to_text
+from flightapp.tui import LocalSource, MissionMonitor, RemoteSource, image_to_text, policy_text
 from mission.spec import MissionSpec
 from mission.state_machine import Phase
 from sim.scenario import SCENARIO_DIR, load_scenario
 from sim.vehicle import SimVehicle
 
 
-def lockstep_runner(scenario_file: str = "red_truck.json") -> tuple[MissionRunner, OperatorInbox]:
-    """A real in-process mission (as `flightapp mission --lockstep --policy oracle` builds it), no log."""
+def lockstep_runner(scenario_file: str = "red_truck.json", policy: str = "oracle"
+                    ) -> tuple[MissionRunner, OperatorInbox]:
+    """A real in-process mission (as `flightapp mission --lockstep --policy P` builds it), no log."""
     scenario = load_scenario(SCENARIO_DIR / scenario_file)
     spec = _with_scenario_prior(MissionSpec(scenario.instruction), scenario)
     sim = _sim_vehicle(scenario, 0, SimVehicle)
     vehicle = InProcessVehicle(sim)
     camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
     operator = OperatorInbox()
-    runner = MissionRunner(vehicle, camera, make_policy("oracle", scenario), spec, None, operator)
+    runner = MissionRunner(vehicle, camera, make_policy(policy, scenario), spec, None, operator)
     return runner, operator
 
 
@@ -176,3 +177,27 @@ def test_image_to_text_half_blocks() -> None:
     assert len(lines) == 4 and all(ln == "▀" * 8 for ln in lines)
     top_span = text.spans[0].style
     assert "rgb(255,0,0)" in str(top_span.color.name if hasattr(top_span, "color") else top_span)
+
+
+def test_the_policy_panel_says_who_flies_the_default_policy() -> None:
+    asyncio.run(_the_policy_panel_says_who_flies())
+
+
+async def _the_policy_panel_says_who_flies() -> None:
+    # The default mission (freqnav-assisted) without an area: the baseline searches first.
+    runner, operator = lockstep_runner(policy="freqnav-assisted")
+    server = MonitorServer(runner, operator, port=0)
+    await server.start()
+    task = asyncio.ensure_future(runner.run())
+    try:
+        await wait_for(lambda: runner.latest.get("result") is not None, timeout_s=60)
+        snap = server.snapshot()
+        assert snap["policy_name"] == "freqnav-assisted"
+        assert snap["policy"]["flying"] == "search"
+        assert "flying search" in str(policy_text(snap))
+    finally:
+        operator.post("takeover")
+        await asyncio.wait_for(task, 60)
+        await server.close()
+    # A policy without the notion shows no such field.
+    assert "flying" not in str(policy_text({"policy": {"stop_prob": 0.1, "bank": None}}))
