@@ -207,6 +207,7 @@ def build_snapshot(
         }
         if result is not None:
             wp = result.waypoint
+            info = result.info if isinstance(result.info, dict) else {}
             snap["policy"].update(
                 {
                     "stop_prob": _num(result.stop_prob, 3),
@@ -215,10 +216,10 @@ def build_snapshot(
                     "bank": result.bank,
                     "waypoint": {"dx": _num(wp.dx, 2), "dz": _num(wp.dz, 2), "dyaw": _num(wp.dyaw, 3)},
                     # freqnav-assisted: who flew this answer (search, descent, freqnav, baseline)
-                    "flying": result.info.get("flying") if isinstance(result.info, dict) else None,
+                    "flying": info.get("flying"),
                 }
             )
-            remote = result.info.get("remote") if isinstance(result.info, dict) else None
+            remote = info.get("remote")
             if isinstance(remote, dict):  # a ground server: where the step's time went
                 server = remote.get("server") or {}
                 snap["policy"]["remote"] = {
