@@ -47,6 +47,19 @@ def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObj
     return np.concatenate(out)
 
 
+# The seen split's categories (sim/scenario.py): the category head's classes. The held-out ones (boat,
+# bicycle) get no class, so their cells teach only "none of these six", never their own word.
+CATEGORY_CLASSES: tuple[str, ...] = ("truck", "car", "van", "bus", "tent", "container")
+_CLASS_BITS = np.array([sum(1 << _PAIR_BIT[(c, k)] for c in COLOUR_NAMES) for k in CATEGORY_CLASSES], np.uint64)
+
+
+def category_cells(cells: np.ndarray) -> np.ndarray:
+    """(..., 16, 8, len(CATEGORY_CLASSES)) float32 from (..., 16, 8) pair cells: 1 where an object of
+    that category, whatever its colour, has a visible pixel in the cell."""
+    cells = np.asarray(cells, np.uint64)[..., None]
+    return ((cells & _CLASS_BITS) != 0).astype(np.float32)
+
+
 def visible_pairs(cells: np.ndarray) -> list[tuple[str, str]]:
     """The colour-category pairs with a pixel in any cell of one sample's (16, 8) grid."""
     union = int(np.bitwise_or.reduce(cells.ravel()))

@@ -24,6 +24,7 @@ import numpy as np
 
 from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
+from flightapp.referents import category_cells
 
 
 class ShardDataset:
@@ -140,6 +141,9 @@ class ShardDataset:
         }
         for key in ("state", "history", "action", "stop", "heatmap", "target_visible", "target_mask", "has_mask"):
             out[key] = self.arrays[key][idx].copy()
+        # what each cell shows, whatever the instruction names: negatives and referents leave it as is
+        out["category_cells"] = category_cells(self.arrays["pair_cells"][idx])
+        out["has_pairs"] = self.arrays["has_pairs"][idx].astype(np.float32)
         if rng is not None and negatives and self.negatives > 0:
             from sim.scenario import absent_target_instruction
 
@@ -296,6 +300,7 @@ class TrainArgs:
     router_lr: float | None = None  # lr of the router's text projection (default: lr)
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
     near_weight: float = 1.0  # stage 1 draws samples within the success radius W times as often
+    category: float = 0.0  # > 0: add the per-cell category head with this loss weight (config.category_weight)
 
 
 def _init_config(init: Path) -> dict[str, Any]:
@@ -359,6 +364,8 @@ def train(args: TrainArgs) -> Path:
             changes["grounded_source"] = args.grounded_source
         if args.route_info > 0:
             changes["route_info_weight"] = args.route_info
+        if args.category > 0:
+            changes["category_weight"] = args.category
         if args.init is not None:
             from safetensors import safe_open
 
@@ -477,6 +484,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "new_lr": args.new_lr, "router_lr": args.router_lr, "negatives": args.negatives, "referents": args.referents,
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
             "joint": args.joint, "colour_synonyms": args.colour_synonyms, "near_weight": args.near_weight,
+            "category": args.category,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -549,6 +557,9 @@ def main(argv: list[str]) -> int:
                    help="add the per-cell target-mask head with this loss weight (needs shards with target_mask)")
     p.add_argument("--grid-mask", type=float, default=0.0,
                    help="add the target-mask head on the view grids (before the router) with this loss weight")
+    p.add_argument("--category", type=float, default=0.0,
+                   help="add a head on the view grids naming each cell's category (shards with pair_cells), "
+                        "with this loss weight (stage 1; new, or added to --init)")
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--grid-mask-queries", action="store_true",
@@ -588,6 +599,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--referent-contrast weights the referents: add --referents F")
     if not (math.isfinite(a.near_weight) and 1 <= a.near_weight <= 10):
         raise UserError("--near-weight must be in [1, 10]")
+    if not (math.isfinite(a.category) and 0 <= a.category <= 10):
+        raise UserError("--category must be in [0, 10]")
     if not 0 <= a.stop_referents <= 0.9:
         raise UserError("--stop-referents must be in [0, 0.9]")
     if a.router_lr is not None and not (math.isfinite(a.router_lr) and a.router_lr > 0):
@@ -611,7 +624,7 @@ def main(argv: list[str]) -> int:
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,
-                     router_lr=a.router_lr, near_weight=a.near_weight)
+                     router_lr=a.router_lr, near_weight=a.near_weight, category=a.category)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

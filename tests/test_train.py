@@ -305,6 +305,52 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
     assert history and "target_mask" in history[-1]
 
 
+def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Path) -> None:
+    from flightapp.referents import CATEGORY_CLASSES, category_cells, pair_cells_grid, pair_mask
+    from sim.world import WorldObject
+
+    objs = (WorldObject("truck", "red", 0, 0, 0, 1, 1, 1, True), WorldObject("truck", "blue", 0, 0, 0, 1, 1, 1),
+            WorldObject("boat", "red", 0, 0, 0, 1, 1, 1))
+    front, down = np.zeros((224, 224), np.uint16), np.zeros((224, 224), np.uint16)
+    front[0, 0], front[30, 200], down[100, 100] = 1, 2, 3
+    labels = category_cells(pair_cells_grid(front, down, objs))
+    truck = CATEGORY_CLASSES.index("truck")
+    assert labels.shape == (16, 8, len(CATEGORY_CLASSES)) and labels.sum() == 2  # the held-out boat: no class
+    assert labels[0, 0, truck] == labels[1, 7, truck] == 1
+    data = ShardDataset(dataset)
+    batch = data.batch(np.arange(len(data)), np.random.default_rng(0))
+    cells = data.arrays["pair_cells"]
+    for j in range(len(data)):  # each class's cells are the union of its pairs' cells over the colours
+        for k, category in enumerate(CATEGORY_CLASSES):
+            union = np.max([pair_mask(cells[j], c, category) for c in ("red", "blue", "white", "yellow", "green",
+                                                                        "black", "orange", "silver")], axis=0)
+            assert np.array_equal(batch["category_cells"][j, ..., k], union)
+    assert batch["category_cells"].sum() > 0 and batch["has_pairs"].all()
+
+
+def test_the_category_head_is_added_to_an_init_and_its_loss_falls(dataset: Path, tmp_path: Path) -> None:
+    from flightapp.errors import UserError
+    from flightapp.train import main
+
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    data = ShardDataset(dataset)
+    batch = data.batch(np.arange(min(len(data), 16)))
+    loss = {}
+    for steps in (1, 40):
+        out = tmp_path / f"cat-{steps}"
+        train(TrainArgs(dataset, out, stage1_steps=steps, stage2_steps=0, batch_size=8, threads=1, init=base,
+                        category=1.0, new_lr=1e-2))
+        model = load_checkpoint(out)
+        assert model.config.category_weight == 1.0
+        loss[steps] = float(model.set_stage(1).forward_train(batch)["category"])
+    before, after = load_file(str(base / "model.safetensors")), load_file(str(out / "model.safetensors"))
+    assert sorted(set(after) - set(before)) == ["category_head.bias", "category_head.weight"]
+    assert loss[40] < 0.5 * loss[1]  # from about log 2 toward the few cells that show an object
+    with pytest.raises(UserError, match="--category must be"):
+        main(["--data", str(dataset), "--out", str(tmp_path / "bad"), "--category", "-1"])
+
+
 def test_joint_stage_one_trains_the_action_head_with_perception(dataset: Path, tmp_path: Path) -> None:
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))

@@ -117,6 +117,11 @@ class FreqNavConfig:
     # Not in the preprint: > 0 adds this weight times router.routing_information_loss to the
     # perception losses (stage 1), so the bank choice depends on the target text (see there)
     route_info_weight: float = 0.0
+    # Not in the preprint: > 0 adds a training-only head on the two 8x8 view grids (before the router)
+    # that names, per cell, which of the seen categories it shows, whatever the instruction: a dense
+    # "this blob is a bus" signal into the vision encoder, which the text-conditioned losses give only
+    # for the one named object (the tiny backbone's failures are same-colour objects of another size)
+    category_weight: float = 0.0
     dropout: float = 0.0
 
     def __post_init__(self) -> None:

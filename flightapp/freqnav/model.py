@@ -39,6 +39,7 @@ from flightapp.freqnav.grounding import (
 )
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
 from flightapp.freqnav.router import FrequencyTokenRouter, routing_information_loss
+from flightapp.referents import CATEGORY_CLASSES
 
 
 @dataclass
@@ -51,6 +52,7 @@ class Perception:
     mask_logits: Tensor | None  # (B, 16, 8) with the target-mask head
     grid_mask_logits: Tensor | None = None  # (B, 16, 8) with the grid target-mask head (training only)
     route_logits: Tensor | None = None  # (B, 6) the router's noise-free logits; None unrouted
+    category_logits: Tensor | None = None  # (B, 16, 8, C) with the category head (training only)
 
     def grounded_prob(self, source: str) -> Tensor:
         """(B,) the SEARCH->REACH signal: the grounded head's, or the mask head's peak, probability."""
@@ -72,6 +74,13 @@ class Prediction:
         return iter((self.actions, self.stop_prob, self.bank, self.heatmap))
 
 
+def category_loss(logits: Tensor, labels: Tensor, valid: Tensor) -> Tensor:
+    """Per-cell, per-class binary cross-entropy over the samples with pair labels (0 when none has)."""
+    if not bool(valid.any()):
+        return logits.sum() * 0
+    return F.binary_cross_entropy_with_logits(logits[valid], labels[valid].float())
+
+
 class FreqNavModel(nn.Module):
     def __init__(self, config: FreqNavConfig) -> None:
         super().__init__()
@@ -83,6 +92,7 @@ class FreqNavModel(nn.Module):
         self.action_head = ActionHead(config, h)
         self.grid_mask_head = nn.Linear(h, 1) if config.grid_mask_weight > 0 else None
         self.grid_mask_query = nn.Parameter(torch.zeros(h)) if config.grid_mask_to_queries else None
+        self.category_head = nn.Linear(h, len(CATEGORY_CLASSES)) if config.category_weight > 0 else None
         self.normalizer = ActionNormalizer(config)
         self.stage = 0
         self.set_stage(0)
@@ -99,6 +109,7 @@ class FreqNavModel(nn.Module):
     def perception_parameters(self) -> list[nn.Parameter]:
         extra = list(self.grid_mask_head.parameters()) if self.grid_mask_head is not None else []
         extra += [self.grid_mask_query] if self.grid_mask_query is not None else []
+        extra += list(self.category_head.parameters()) if self.category_head is not None else []
         return [*self.backbone.perception_parameters(), *self.router.parameters(), *self.grounding.parameters(),
                 *extra]
 
@@ -130,9 +141,13 @@ class FreqNavModel(nn.Module):
             grid_mask = self.grid_mask_head(torch.cat([front, down], dim=1)).squeeze(-1).float()  # front rows on top
             if self.grid_mask_query is not None:  # query k sits on cell k of the same 16 x 8 grid
                 queries = queries + grid_mask.flatten(1)[..., None].to(queries.dtype) * self.grid_mask_query
+        category = None
+        if self.category_head is not None:  # (B, 16, 8, C), front rows on top
+            category = self.category_head(torch.cat([front, down], dim=1)).float()
         q = self.backbone.forward_sequence(routed.tokens, text, queries).float()
         return Perception(q, routed.bank, routed.probs, self.grounding.heatmap_logits(q),
-                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q), grid_mask, routed.logits)
+                          self.grounding.grounded_logit(q), self.grounding.mask_logits(q), grid_mask, routed.logits,
+                          category)
 
     def _actions_normalised(self, batch: Mapping[str, Any]) -> Tensor:
         a = batch["action"]
@@ -157,11 +172,13 @@ class FreqNavModel(nn.Module):
                 gr = F.binary_cross_entropy_with_logits(per.grounded_logit, batch["target_visible"].float())
             else:
                 gr = zero
-            mk = gm = ri = zero
+            mk = gm = ri = ct = zero
             if per.mask_logits is not None and "target_mask" in batch:
                 mk = target_mask_loss(per.mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
             if per.grid_mask_logits is not None and "target_mask" in batch:
                 gm = target_mask_loss(per.grid_mask_logits, batch["target_mask"], batch["has_mask"] > 0.5)
+            if per.category_logits is not None and "category_cells" in batch:
+                ct = category_loss(per.category_logits, batch["category_cells"], batch["has_pairs"] > 0.5)
             route_info = per.route_logits is not None and cfg.route_info_weight > 0
             if route_info:
                 ri = routing_information_loss(per.route_logits, cfg.gumbel_tau)
@@ -175,7 +192,7 @@ class FreqNavModel(nn.Module):
             stop = F.binary_cross_entropy_with_logits(self.action_head.stop_logit(ctx), batch["stop"].float(),
                                                       pos_weight=pos_w)
         perception = (cfg.heatmap_weight * hm + cfg.grounded_weight * gr + cfg.target_mask_weight * mk
-                      + cfg.grid_mask_weight * gm + cfg.route_info_weight * ri)
+                      + cfg.grid_mask_weight * gm + cfg.route_info_weight * ri + cfg.category_weight * ct)
         control = cfg.flow_weight * flow + cfg.stop_weight * stop
         total = {0: perception + control, 1: perception, 2: control}[self.stage]
         out = {"flow": flow, "stop": stop, "heatmap": hm, "grounded": gr, "total": total}
@@ -183,6 +200,8 @@ class FreqNavModel(nn.Module):
             out["target_mask"] = mk
         if per.grid_mask_logits is not None:
             out["grid_mask"] = gm
+        if per.category_logits is not None:
+            out["category"] = ct
         if route_info:
             out["route_info"] = ri
         if per.route_probs is not None:
