@@ -300,6 +300,7 @@ class TrainArgs:
     router_lr: float | None = None  # lr of the router's text projection (default: lr)
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
     near_weight: float = 1.0  # stage 1 draws samples within the success radius W times as often
+    grid_attention: bool = False  # add the self-attention block over the view grids (added to --init too)
     category: float = 0.0  # > 0: add the per-cell category head with this loss weight (config.category_weight)
 
 
@@ -366,6 +367,8 @@ def train(args: TrainArgs) -> Path:
             changes["route_info_weight"] = args.route_info
         if args.category > 0:
             changes["category_weight"] = args.category
+        if args.grid_attention:
+            changes["grid_attention"] = True
         if args.init is not None:
             from safetensors import safe_open
 
@@ -484,7 +487,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "new_lr": args.new_lr, "router_lr": args.router_lr, "negatives": args.negatives, "referents": args.referents,
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
             "joint": args.joint, "colour_synonyms": args.colour_synonyms, "near_weight": args.near_weight,
-            "category": args.category,
+            "category": args.category, "grid_attention": args.grid_attention,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -557,6 +560,9 @@ def main(argv: list[str]) -> int:
                    help="add the per-cell target-mask head with this loss weight (needs shards with target_mask)")
     p.add_argument("--grid-mask", type=float, default=0.0,
                    help="add the target-mask head on the view grids (before the router) with this loss weight")
+    p.add_argument("--grid-attention", action="store_true",
+                   help="add self-attention over each view's 8 x 8 cells after the CNN (new, or added to --init; "
+                        "tiny backbone)")
     p.add_argument("--category", type=float, default=0.0,
                    help="add a head on the view grids naming each cell's category (shards with pair_cells), "
                         "with this loss weight (stage 1; new, or added to --init)")
@@ -624,7 +630,8 @@ def main(argv: list[str]) -> int:
                      grid_mask=a.grid_mask, joint=a.joint, referents=a.referents,
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,
-                     router_lr=a.router_lr, near_weight=a.near_weight, category=a.category)
+                     router_lr=a.router_lr, near_weight=a.near_weight, category=a.category,
+                     grid_attention=a.grid_attention)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -468,6 +468,37 @@ def test_the_size_lexicon_is_added_to_an_init_and_learns_off_its_zero_init(datas
     assert load_file(str(altitude / "model.safetensors"))["backbone.size_lexicon.weight"].shape == (128, 5)
 
 
+def test_grid_attention_is_added_to_an_init_as_the_identity_and_then_learns(dataset: Path, tmp_path: Path) -> None:
+    import torch
+
+    base = tmp_path / "base"
+    train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
+    model = load_checkpoint(base).eval()
+    batch = ShardDataset(dataset).batch(np.arange(4))
+    added = load_checkpoint(base, config_changes={"grid_attention": True}).eval()
+    with torch.no_grad():
+        from flightapp.freqnav.inputs import stack_views, to_tensors
+
+        t = to_tensors(batch, model.device)
+        plain = model.backbone.encode_vision(stack_views(t["front"], t["down"]),
+                                             model.backbone.encode_text(t["instruction"], t["state"]))
+        new = added.backbone.encode_vision(stack_views(t["front"], t["down"]),
+                                           added.backbone.encode_text(t["instruction"], t["state"]))
+    assert all(torch.equal(a, b) for a, b in zip(plain, new))  # the zero-initialised block changes nothing
+    tuned = tmp_path / "tuned"
+    train(TrainArgs(dataset, tuned, stage1_steps=2, stage2_steps=0, batch_size=4, threads=1, init=base,
+                    grid_attention=True, new_lr=1e-2))
+    after = load_file(str(tuned / "model.safetensors"))
+    assert load_checkpoint(tuned).config.grid_attention
+    assert all(k.startswith("backbone.vision.grid_attention.") for k in set(after) - set(load_file(
+        str(base / "model.safetensors"))))
+    assert np.abs(after["backbone.vision.grid_attention.out.weight"]).max() > 1e-3
+    from flightapp.freqnav.config import FreqNavConfig
+
+    with pytest.raises(ValueError, match="grid_attention is for the tiny backbone"):
+        FreqNavConfig(backbone="qwen2.5-vl", grid_attention=True)
+
+
 def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
                     resume=resume, threads=1, stop_after=stop_after))

@@ -155,6 +155,7 @@ class TinyVisionEncoder(nn.Module):
         self.refine = nn.Sequential(nn.Conv2d(config.hidden, config.hidden, 3, padding=1),
                                     nn.GroupNorm(8, config.hidden), nn.GELU())
         self.film = TextFiLM(config.hidden, (*chans[1:], config.hidden), config.seq_heads) if config.film else None
+        self.grid_attention = GridAttention(config.hidden, config.seq_heads) if config.grid_attention else None
 
     def _run(self, layers: nn.Sequential, x: Tensor, film: list[tuple[Tensor, Tensor]]) -> Tensor:
         """The layers in order, FiLM right after each GroupNorm (before its activation)."""
@@ -179,7 +180,29 @@ class TinyVisionEncoder(nn.Module):
             film = [(torch.cat([g, g]), torch.cat([bt, bt])) for g, bt in self.film(text)]  # both views
         f = self._run(self.stem, views, film)
         f = (f + self._run(self.refine, f, film)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
+        if self.grid_attention is not None:
+            f = self.grid_attention(f)
         return f[:b], f[b:]
+
+
+class GridAttention(nn.Module):
+    """Pre-norm residual self-attention over one view's 8 x 8 cells, with a learned position per cell;
+    the output projection is zero-initialised, so a new block is the identity."""
+
+    def __init__(self, hidden: int, heads: int, cells: int = GRID * GRID) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(hidden)
+        self.pos = nn.Parameter(torch.randn(cells, hidden) * 0.02)
+        self.attn = nn.MultiheadAttention(hidden, heads, batch_first=True)
+        self.out = _zero_linear(hidden, hidden)
+
+    def forward(self, f: Tensor) -> Tensor:
+        """(N, 8, 8, H) -> (N, 8, 8, H)."""
+        n, rows, cols, h = f.shape
+        x = f.reshape(n, rows * cols, h)
+        y = self.norm(x) + self.pos
+        y, _ = self.attn(y, y, y, need_weights=False)
+        return (x + self.out(y)).reshape(n, rows, cols, h)
 
 
 def _zero_linear(n_in: int, n_out: int) -> nn.Linear:

@@ -57,6 +57,11 @@ class FreqNavConfig:
     # ... and that projection also reads log altitude (state[0]), so the named size can be put into
     # pixels: a plain box's metres-per-pixel scale with altitude, which nothing else in the backbone sees
     size_altitude: bool = False
+    # Not in the preprint: a residual self-attention block over each view's 8 x 8 cells after the CNN.
+    # The CNN's receptive field is about 105 px, so a cell cannot see the whole of a bus (112 px long
+    # at 12 m up) nor tell it from a truck (79 px) by extent; attention lets every cell see the others.
+    # Its output projection starts at zero (identity), so it can be added to a trained checkpoint.
+    grid_attention: bool = False
 
     # Qwen2.5-VL backbone
     qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
@@ -146,6 +151,8 @@ class FreqNavConfig:
             raise ValueError("grounded_source 'mask' needs target_mask_weight > 0 (the mask head)")
         if self.colour_lexicon and self.backbone != "tiny":
             raise ValueError("colour_lexicon is for the tiny backbone (a pretrained VLM knows its colours)")
+        if self.grid_attention and self.backbone != "tiny":
+            raise ValueError("grid_attention is for the tiny backbone (Qwen's vision tower attends globally)")
         if self.size_lexicon and self.backbone != "tiny":
             raise ValueError("size_lexicon is for the tiny backbone (a pretrained VLM knows sizes)")
         if self.size_altitude and not self.size_lexicon:
