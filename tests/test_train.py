@@ -343,7 +343,7 @@ def test_the_category_head_is_added_to_an_init_and_its_loss_falls(dataset: Path,
                         category=1.0, new_lr=1e-2))
         model = load_checkpoint(out)
         assert model.config.category_weight == 1.0
-        loss[steps] = float(model.set_stage(1).forward_train(batch)["category"])
+        loss[steps] = float(model.set_stage(1).forward_train(batch)["category"].detach())
     before, after = load_file(str(base / "model.safetensors")), load_file(str(out / "model.safetensors"))
     assert sorted(set(after) - set(before)) == ["category_head.bias", "category_head.weight"]
     assert loss[40] < 0.5 * loss[1]  # from about log 2 toward the few cells that show an object
