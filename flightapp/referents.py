@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.scenario import SPLITS
 from sim.world import CATEGORIES, COLOUR_NAMES, WorldObject
 
 PAIRS: tuple[tuple[str, str], ...] = tuple((c, k) for c in COLOUR_NAMES for k in CATEGORIES)
@@ -47,9 +48,9 @@ def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObj
     return np.concatenate(out)
 
 
-# The seen split's categories (sim/scenario.py): the category head's classes. The held-out ones (boat,
-# bicycle) get no class, so their cells teach only "none of these six", never their own word.
-CATEGORY_CLASSES: tuple[str, ...] = ("truck", "car", "van", "bus", "tent", "container")
+# The seen split's categories: the category head's classes. The held-out ones (boat, bicycle) get no
+# class, so their cells teach only "none of these six", never their own word.
+CATEGORY_CLASSES: tuple[str, ...] = SPLITS["seen"]["categories"]
 _CLASS_BITS = np.array([sum(1 << _PAIR_BIT[(c, k)] for c in COLOUR_NAMES) for k in CATEGORY_CLASSES], np.uint64)
 
 

@@ -307,7 +307,7 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
 
 def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Path) -> None:
     from flightapp.referents import CATEGORY_CLASSES, category_cells, pair_cells_grid, pair_mask
-    from sim.world import WorldObject
+    from sim.world import COLOUR_NAMES, WorldObject
 
     objs = (WorldObject("truck", "red", 0, 0, 0, 1, 1, 1, True), WorldObject("truck", "blue", 0, 0, 0, 1, 1, 1),
             WorldObject("boat", "red", 0, 0, 0, 1, 1, 1))
@@ -322,8 +322,7 @@ def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Pa
     cells = data.arrays["pair_cells"]
     for j in range(len(data)):  # each class's cells are the union of its pairs' cells over the colours
         for k, category in enumerate(CATEGORY_CLASSES):
-            union = np.max([pair_mask(cells[j], c, category) for c in ("red", "blue", "white", "yellow", "green",
-                                                                        "black", "orange", "silver")], axis=0)
+            union = np.max([pair_mask(cells[j], c, category) for c in COLOUR_NAMES], axis=0)
             assert np.array_equal(batch["category_cells"][j, ..., k], union)
     assert batch["category_cells"].sum() > 0 and batch["has_pairs"].all()
 
