@@ -16,7 +16,8 @@ from typing import Any
 from flightapp.fault_matrix import AFTER_S, FAULT_STEP, MAX_STEPS, FaultCase, FaultOutcome, judge
 
 REPO = Path(__file__).resolve().parents[1]
-SPEED = 2.0
+# The baseline answers in ~8 ms, so x4 leaves its 0.8 s sim-time deadline 0.2 s of wall time to spare.
+SPEED = 4.0
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 
@@ -38,7 +39,7 @@ def _wait(ctl: Any, pred: Any, timeout_s: float) -> dict[str, Any]:
 
 
 def run_mavlink_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
-    """Fly one MAVLink case in real time (x2) and judge it like the lockstep ones."""
+    """Fly one MAVLink case in real time (x4) and judge it like the lockstep ones."""
     from mission.spec import MissionSpec
     from sim.control_port import ControlClient
     from sim.scenario import SCENARIO_DIR
@@ -50,8 +51,9 @@ def run_mavlink_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutc
                             "--seed", str(seed)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            cwd=REPO, env=ENV)
     log_dir = out_dir / case.name
-    args = [sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--connect",
-            f"udpin://127.0.0.1:{mav}", "--scenario", scenario, "--sim-control", str(ctl_port), "--json",
+    # The baseline, as in the lockstep cases: these cases test the link and the app, not a policy.
+    args = [sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--policy", "baseline",
+            "--connect", f"udpin://127.0.0.1:{mav}", "--scenario", scenario, "--sim-control", str(ctl_port), "--json",
             "--log-dir", str(log_dir), "--max-steps", str(MAX_STEPS)]
     apps: list[subprocess.Popen[str]] = []
     try:
@@ -63,7 +65,8 @@ def run_mavlink_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutc
                                      env=ENV))
         st = _wait(ctl, lambda s: s["mode"] == "OFFBOARD", 120)
         t_offboard = st["time_s"]
-        # FAULT_STEP replanning steps (1 s each) into the navigation, as in the lockstep cases
+        # About FAULT_STEP navigation steps in, as in the lockstep cases: at x4 on this 2-core box the app
+        # took about a wall second per step (30 steps in 33 s), not one period of sim time.
         _wait(ctl, lambda s: s["time_s"] >= t_offboard + FAULT_STEP * SPEED, 60)
         fault_ns = time.time_ns()
         if case.app_fault == "app_restart":
