@@ -102,17 +102,20 @@ class PositionVelocityController:
         # Keep at least a little lift so the tilt limit has a vertical component to act on.
         f[2] = min(f[2], -0.3 * GRAVITY)
         tilt_limited = _limit_tilt(f, g.tilt_max_rad)
-        saturated = not np.allclose(tilt_limited, f)
+        # _limit_tilt hands back f itself when it did not limit it (allclose, which is slow, would say so)
+        unchanged = tilt_limited is f and math.isfinite(f[0] + f[1] + f[2])
+        saturated = not unchanged and not np.allclose(tilt_limited, f)
         f = tilt_limited
-        thrust = float(np.linalg.norm(f) * p.mass_kg)
+        f_norm = math.sqrt(f.dot(f))  # = np.linalg.norm(f)
+        thrust = float(f_norm * p.mass_kg)
         max_total = 4 * p.max_thrust_per_motor_n
         if thrust > max_total:
             saturated = True
             thrust = max_total
         if not saturated:
             self._i += err * dt
-        self._i = np.clip(self._i, -5.0, 5.0)
-        body_z = f / np.linalg.norm(f) * -1.0
+        self._i = np.minimum(np.maximum(self._i, -5.0), 5.0)
+        body_z = f / f_norm * -1.0
         return AttitudeSetpoint(_quat_from_z_and_yaw(body_z, yaw_sp), thrust, yaw_rate_ff)
 
 
@@ -137,8 +140,9 @@ class AttitudeRateController:
             q_err = -q_err
         rate_sp = 2.0 * q_err[1:] * np.array([g.att_p_rp, g.att_p_rp, g.att_p_yaw])
         rate_sp[2] += yaw_rate_ff
-        rate_sp[:2] = np.clip(rate_sp[:2], -g.rate_max_rp, g.rate_max_rp)
-        rate_sp[2] = float(np.clip(rate_sp[2], -g.rate_max_yaw, g.rate_max_yaw))
+        # minimum/maximum rather than np.clip, whose wrapper costs more than the loop at 250 Hz (same values)
+        rate_sp[:2] = np.minimum(np.maximum(rate_sp[:2], -g.rate_max_rp), g.rate_max_rp)
+        rate_sp[2] = min(max(rate_sp[2], -g.rate_max_yaw), g.rate_max_yaw)
         return rate_sp
 
     def torques_from_rates(self, rate_sp: np.ndarray, rates: np.ndarray, dt: float, in_air: bool) -> np.ndarray:
@@ -147,7 +151,7 @@ class AttitudeRateController:
         err = rate_sp - rates
         if in_air:
             self._i += err * dt
-            self._i = np.clip(self._i, -0.5, 0.5)
+            self._i = np.minimum(np.maximum(self._i, -0.5), 0.5)
         else:
             self._i[:] = 0.0
         d_rate = (rates - self._prev_rate) / dt
@@ -196,7 +200,7 @@ class Mixer:
                 per_motor -= per_motor.max() - f_max
             if per_motor.min() < 0.0:
                 per_motor -= per_motor.min()
-        per_motor = np.clip(per_motor, 0.0, f_max)
+        per_motor = np.minimum(np.maximum(per_motor, 0.0), f_max)
         return np.maximum(np.sqrt(per_motor / f_max), idle)
 
 
@@ -224,11 +228,18 @@ def _limit_tilt(f: np.ndarray, tilt_max: float) -> np.ndarray:
 
 def _quat_from_z_and_yaw(body_z: np.ndarray, yaw: float) -> np.ndarray:
     """Attitude whose body z axis is body_z (NED) and whose heading is yaw (PX4's bodyzToAttitude)."""
-    z = body_z / np.linalg.norm(body_z)
+    z = body_z / math.sqrt(body_z.dot(body_z))  # = np.linalg.norm; this runs at 50 Hz in lockstep evals
     y_c = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-    x = np.cross(y_c, z)
+    x = _cross(y_c, z)
     if z[2] < 0:
         x = -x
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    x /= math.sqrt(x.dot(x))
+    y = _cross(z, x)
     return quat_from_matrix(np.column_stack([x, y, z]))
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross of two 3-vectors, term for term as numpy computes it, without its axis handling."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])

@@ -18,6 +18,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -116,6 +117,15 @@ class QuadDynamics:
             initialised = self._fdm.run_ic()
         if not initialised:
             raise RuntimeError("JSBSim failed to initialise the quad model")
+        # Property nodes looked up once: by name, every access walks the property tree, and step()
+        # and state() run at the physics rate.
+        pm = self._fdm.get_property_manager()
+        self._motor_nodes = [_node(pm, f"external_reactions/motor{i}/magnitude") for i in range(4)]
+        self._yaw_node = _node(pm, "external_reactions/yaw_torque/magnitude-lbsft")
+        self._drag_nodes = [_node(pm, f"external_reactions/drag_{a}/magnitude") for a in "xyz"]
+        self._air_nodes = [_node(pm, f"velocities/{a}-aero-fps") for a in "uvw"]
+        self._rho_node = _node(pm, "atmosphere/rho-slugs_ft3")
+        self._state_nodes = [_node(pm, name) for name in _STATE_PROPERTIES]
         self.time_s = 0.0
 
     # -- environment ------------------------------------------------------------------------
@@ -143,51 +153,63 @@ class QuadDynamics:
     def step(self, u: np.ndarray) -> None:
         """Advance one physics step with normalised motor commands u (4,) in [0, 1]."""
         p = self.params
-        u = np.clip(np.nan_to_num(np.asarray(u, dtype=float)), 0.0, 1.0)
+        # Plain ufuncs, not nan_to_num/clip: this runs at the physics rate, where their Python wrappers
+        # cost more than the physics (same values).
+        u = np.asarray(u, dtype=float)
+        if not np.isfinite(u).all():
+            u = np.nan_to_num(u)
+        u = np.minimum(np.maximum(u, 0.0), 1.0)
         tau = np.where(u > self._motor_speed, p.motor_tau_up_s, p.motor_tau_down_s)
         self._motor_speed += (u - self._motor_speed) * (self.dt / (tau + self.dt))
         thrust = p.max_thrust_per_motor_n * self.motor_health * self._motor_speed**2
         self._thrust = thrust
-        fdm = self._fdm
-        for i in range(4):
-            fdm[f"external_reactions/motor{i}/magnitude"] = thrust[i] / LBF
-        fdm["external_reactions/yaw_torque/magnitude-lbsft"] = (
-            float(np.dot(MOTOR_YAW_SIGN, thrust)) * p.yaw_torque_per_thrust_m / LBF_FT
-        )
+        for i, node in enumerate(self._motor_nodes):
+            node.set_double_value(thrust[i] / LBF)
+        self._yaw_node.set_double_value(float(np.dot(MOTOR_YAW_SIGN, thrust)) * p.yaw_torque_per_thrust_m / LBF_FT)
         # Drag acts on the velocity relative to the air, which is how wind pushes the vehicle.
-        v_air = np.array(
-            [fdm["velocities/u-aero-fps"], fdm["velocities/v-aero-fps"], fdm["velocities/w-aero-fps"]]
-        ) * FT
-        rho = fdm["atmosphere/rho-slugs_ft3"] * 515.378818
-        quad = 0.5 * rho * p.body_cda_m2 * np.linalg.norm(v_air) * v_air
+        v_air = np.array([n.get_double_value() for n in self._air_nodes]) * FT
+        rho = self._rho_node.get_double_value() * 515.378818
+        quad = 0.5 * rho * p.body_cda_m2 * math.sqrt(v_air.dot(v_air)) * v_air  # = np.linalg.norm, cheaper
         drag = -np.array([p.rotor_drag_xy, p.rotor_drag_xy, p.rotor_drag_z]) * v_air - quad
-        fdm["external_reactions/drag_x/magnitude"] = drag[0] / LBF
-        fdm["external_reactions/drag_y/magnitude"] = drag[1] / LBF
-        fdm["external_reactions/drag_z/magnitude"] = drag[2] / LBF
-        fdm.run()
+        for i, node in enumerate(self._drag_nodes):
+            node.set_double_value(drag[i] / LBF)
+        self._fdm.run()
         self.time_s += self.dt
 
     def state(self) -> RigidBodyState:
         """Read the rigid-body state out of JSBSim in SI units."""
-        fdm = self._fdm
-        agl = fdm["position/h-agl-ft"] * FT
+        (agl_ft, lat, lon, h_sl_ft, vn, ve, vd, phi, theta, psi, p_rate, q_rate, r_rate) = [
+            n.get_double_value() for n in self._state_nodes]
+        agl = agl_ft * FT
         on_ground = agl < self.params.gear_height_m + 0.03
         return RigidBodyState(
-            lat_deg=fdm["position/lat-geod-deg"],
-            lon_deg=fdm["position/long-gc-deg"],
-            alt_amsl_m=fdm["position/h-sl-ft"] * FT - self.params.gear_height_m,
+            lat_deg=lat,
+            lon_deg=lon,
+            alt_amsl_m=h_sl_ft * FT - self.params.gear_height_m,
             alt_agl_m=agl - self.params.gear_height_m,
-            velocity_ned=np.array(
-                [fdm["velocities/v-north-fps"], fdm["velocities/v-east-fps"], fdm["velocities/v-down-fps"]]
-            ) * FT,
-            euler_rad=np.array([fdm["attitude/phi-rad"], fdm["attitude/theta-rad"], fdm["attitude/psi-rad"]]),
-            rates_body=np.array(
-                [fdm["velocities/p-rad_sec"], fdm["velocities/q-rad_sec"], fdm["velocities/r-rad_sec"]]
-            ),
+            velocity_ned=np.array([vn, ve, vd]) * FT,
+            euler_rad=np.array([phi, theta, psi]),
+            rates_body=np.array([p_rate, q_rate, r_rate]),
             on_ground=on_ground,
             motor_speed=self._motor_speed.copy(),
             thrust_n=getattr(self, "_thrust", np.zeros(4)).copy(),
         )
+
+
+# The order state() unpacks them in.
+_STATE_PROPERTIES = (
+    "position/h-agl-ft", "position/lat-geod-deg", "position/long-gc-deg", "position/h-sl-ft",
+    "velocities/v-north-fps", "velocities/v-east-fps", "velocities/v-down-fps",
+    "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
+    "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
+)
+
+
+def _node(pm: Any, name: str) -> Any:
+    node = pm.get_node(name)
+    if node is None:
+        raise RuntimeError(f"the JSBSim quad model has no property {name}")
+    return node
 
 
 def _libc_fflush() -> None:

@@ -54,7 +54,7 @@ def quat_from_matrix(m: np.ndarray) -> np.ndarray:
         s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
         q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
     out = np.array(q)
-    return out / np.linalg.norm(out)
+    return out / math.sqrt(out.dot(out))  # = np.linalg.norm(out), without its dispatch
 
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
