@@ -157,9 +157,12 @@ def test_sigkilled_mission_leaves_a_readable_repairable_log(sim: Sim, tmp_path: 
 
 
 def test_short_mission_with_the_shipped_freqnav_checkpoint(tmp_path: Path) -> None:
-    # x2: the mission keeps sim time, so at x4 its 0.8 s deadline would be 0.2 s of a busy CPU's wall time
-    proc = mission("land on the red truck", "--policy", "freqnav", "--speed", "2", "--max-steps", "12",
-                   "--json", "--log-dir", str(tmp_path))
+    # x2: the mission keeps sim time, so at x4 its 0.8 s deadline would be 0.2 s of a busy CPU's wall time.
+    # The horizon ends it, and landing where it is keeps the test from waiting out a return to home.
+    spec = tmp_path / "short.toml"
+    spec.write_text('instruction = "land on the red truck"\nabort_action = "land"\n')
+    proc = mission("land on the red truck", "--mission", str(spec), "--policy", "freqnav", "--speed", "2",
+                   "--max-steps", "12", "--json", "--log-dir", str(tmp_path))
     out_s, err = proc.communicate(timeout=240)
     assert proc.returncode in (0, 1), err[-2000:]
     out = json.loads(out_s)
