@@ -16,7 +16,7 @@ from typing import Any
 from flightapp.fault_matrix import AFTER_S, FAULT_STEP, MAX_STEPS, FaultCase, FaultOutcome, judge
 
 REPO = Path(__file__).resolve().parents[1]
-# The baseline answers in ~8 ms, so x4 leaves its 0.8 s sim-time deadline 0.2 s of wall time to spare.
+# x4: the policy deadline (0.8 s of sim time) is then 0.2 s of wall time, ample for the baseline's ~8 ms.
 SPEED = 4.0
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 

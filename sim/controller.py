@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.dynamics import GRAVITY, MOTOR_YAW_SIGN, QuadParams
+from sim.dynamics import GRAVITY, MOTOR_YAW_SIGN, QuadParams, clip
 from sim.rotations import quat_conjugate, quat_from_matrix, quat_multiply
 
 
@@ -114,7 +114,7 @@ class PositionVelocityController:
             thrust = max_total
         if not saturated:
             self._i += err * dt
-        self._i = np.minimum(np.maximum(self._i, -5.0), 5.0)
+        self._i = clip(self._i, -5.0, 5.0)
         body_z = f / f_norm * -1.0
         return AttitudeSetpoint(_quat_from_z_and_yaw(body_z, yaw_sp), thrust, yaw_rate_ff)
 
@@ -140,9 +140,8 @@ class AttitudeRateController:
             q_err = -q_err
         rate_sp = 2.0 * q_err[1:] * np.array([g.att_p_rp, g.att_p_rp, g.att_p_yaw])
         rate_sp[2] += yaw_rate_ff
-        # minimum/maximum rather than np.clip, whose wrapper costs more than the loop at 250 Hz (same values)
-        rate_sp[:2] = np.minimum(np.maximum(rate_sp[:2], -g.rate_max_rp), g.rate_max_rp)
-        rate_sp[2] = min(max(rate_sp[2], -g.rate_max_yaw), g.rate_max_yaw)
+        rate_sp[:2] = clip(rate_sp[:2], -g.rate_max_rp, g.rate_max_rp)
+        rate_sp[2] = clip(rate_sp[2], -g.rate_max_yaw, g.rate_max_yaw)
         return rate_sp
 
     def torques_from_rates(self, rate_sp: np.ndarray, rates: np.ndarray, dt: float, in_air: bool) -> np.ndarray:
@@ -151,7 +150,7 @@ class AttitudeRateController:
         err = rate_sp - rates
         if in_air:
             self._i += err * dt
-            self._i = np.minimum(np.maximum(self._i, -0.5), 0.5)
+            self._i = clip(self._i, -0.5, 0.5)
         else:
             self._i[:] = 0.0
         d_rate = (rates - self._prev_rate) / dt
@@ -200,7 +199,7 @@ class Mixer:
                 per_motor -= per_motor.max() - f_max
             if per_motor.min() < 0.0:
                 per_motor -= per_motor.min()
-        per_motor = np.minimum(np.maximum(per_motor, 0.0), f_max)
+        per_motor = clip(per_motor, 0.0, f_max)
         return np.maximum(np.sqrt(per_motor / f_max), idle)
 
 

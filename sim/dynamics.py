@@ -153,12 +153,10 @@ class QuadDynamics:
     def step(self, u: np.ndarray) -> None:
         """Advance one physics step with normalised motor commands u (4,) in [0, 1]."""
         p = self.params
-        # Plain ufuncs, not nan_to_num/clip: this runs at the physics rate, where their Python wrappers
-        # cost more than the physics (same values).
         u = np.asarray(u, dtype=float)
-        if not np.isfinite(u).all():
+        if not np.isfinite(u).all():  # nan_to_num only when needed: its wrapper is slow at this rate
             u = np.nan_to_num(u)
-        u = np.minimum(np.maximum(u, 0.0), 1.0)
+        u = clip(u, 0.0, 1.0)
         tau = np.where(u > self._motor_speed, p.motor_tau_up_s, p.motor_tau_down_s)
         self._motor_speed += (u - self._motor_speed) * (self.dt / (tau + self.dt))
         thrust = p.max_thrust_per_motor_n * self.motor_health * self._motor_speed**2
@@ -203,6 +201,12 @@ _STATE_PROPERTIES = (
     "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad",
     "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
 )
+
+
+def clip(x: Any, lo: float, hi: float) -> Any:
+    """np.clip's values (NaN stays NaN) without its Python wrapper, which costs more than the physics
+    at the 250 Hz rate the dynamics and the rate loop run at."""
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 def _node(pm: Any, name: str) -> Any:
