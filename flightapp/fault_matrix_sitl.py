@@ -16,7 +16,6 @@ from typing import Any
 from flightapp.fault_matrix import AFTER_S, FAULT_STEP, MAX_STEPS, FaultCase, FaultOutcome, judge
 
 REPO = Path(__file__).resolve().parents[1]
-# x4: the policy deadline (0.8 s of sim time) is then 0.2 s of wall time, ample for the baseline's ~8 ms.
 SPEED = 4.0
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
@@ -65,8 +64,8 @@ def run_mavlink_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutc
                                      env=ENV))
         st = _wait(ctl, lambda s: s["mode"] == "OFFBOARD", 120)
         t_offboard = st["time_s"]
-        # About FAULT_STEP navigation steps in, as in the lockstep cases: at x4 on this 2-core box the app
-        # took about a wall second per step (30 steps in 33 s), not one period of sim time.
+        # FAULT_STEP navigation steps in, as in the lockstep cases: an app given --connect does not know
+        # the sim's speed and steps on the wall clock, one step a wall second, SPEED sim seconds.
         _wait(ctl, lambda s: s["time_s"] >= t_offboard + FAULT_STEP * SPEED, 60)
         fault_ns = time.time_ns()
         if case.app_fault == "app_restart":
