@@ -51,7 +51,7 @@ def mission(port: int, log_dir: Path, yield_s: float | None = None) -> subproces
         spec.write_text(f'instruction = "land on the red truck"\n[timeouts]\npolicy_yield_s = {yield_s}\n')
         extra = ["--mission", str(spec)]
     return subprocess.Popen([sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--policy",
-                             f"ws://127.0.0.1:{port}", "--speed", "2", "--json", "--log-dir", str(log_dir), *extra],
+                             f"ws://127.0.0.1:{port}", "--speed", "4", "--json", "--log-dir", str(log_dir), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
 
 
@@ -62,8 +62,8 @@ def outputs(log: Path) -> list[dict]:
 def test_server_killed_mid_flight_hover_then_reconnect_and_land(tmp_path: Path, free_port) -> None:  # type: ignore[no-untyped-def]
     port = free_port("tcp")
     server = serve(port)
-    # At x2 the server's ~2 s outage plus its restart is ~10 mission seconds: allow 30 before yielding.
-    app = mission(port, tmp_path, yield_s=30.0)
+    # At x4 the server's ~2 s outage plus its restart is ~20 mission seconds: allow 60 before yielding.
+    app = mission(port, tmp_path, yield_s=60.0)
     try:
         wait_requests(port, 12, 120)
         server.send_signal(signal.SIGKILL)
