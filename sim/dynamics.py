@@ -97,6 +97,7 @@ class QuadDynamics:
         self.dt = dt
         self.motor_health = np.ones(4)
         self._motor_speed = np.zeros(4)
+        self._thrust = np.zeros(4)  # per motor (N), as of the last step
         self._env = Environment()
         with _stdout_silenced():
             self._fdm = jsbsim.FGFDMExec(str(MODEL_ROOT), None)
@@ -190,7 +191,7 @@ class QuadDynamics:
             rates_body=np.array([p_rate, q_rate, r_rate]),
             on_ground=on_ground,
             motor_speed=self._motor_speed.copy(),
-            thrust_n=getattr(self, "_thrust", np.zeros(4)).copy(),
+            thrust_n=self._thrust.copy(),
         )
 
 

@@ -14,6 +14,8 @@ from safetensors.numpy import load_file
 
 from flightapp.collect import collect
 from flightapp.freqnav.checkpoint import load_checkpoint
+from flightapp.freqnav.config import FreqNavConfig
+from flightapp.freqnav.inputs import stack_views, to_tensors
 from flightapp.train import ShardDataset, TrainArgs, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -476,8 +478,6 @@ def test_grid_attention_is_added_to_an_init_as_the_identity_and_then_learns(data
     batch = ShardDataset(dataset).batch(np.arange(4))
     added = load_checkpoint(base, config_changes={"grid_attention": True}).eval()
     with torch.no_grad():
-        from flightapp.freqnav.inputs import stack_views, to_tensors
-
         t = to_tensors(batch, model.device)
         plain = model.backbone.encode_vision(stack_views(t["front"], t["down"]),
                                              model.backbone.encode_text(t["instruction"], t["state"]))
@@ -492,8 +492,6 @@ def test_grid_attention_is_added_to_an_init_as_the_identity_and_then_learns(data
     assert all(k.startswith("backbone.vision.grid_attention.") for k in set(after) - set(load_file(
         str(base / "model.safetensors"))))
     assert np.abs(after["backbone.vision.grid_attention.out.weight"]).max() > 1e-3
-    from flightapp.freqnav.config import FreqNavConfig
-
     with pytest.raises(ValueError, match="grid_attention is for the tiny backbone"):
         FreqNavConfig(backbone="qwen2.5-vl", grid_attention=True)
 
