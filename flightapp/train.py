@@ -564,8 +564,8 @@ def main(argv: list[str]) -> int:
                    help="add self-attention over each view's 8 x 8 cells after the CNN (new, or added to --init; "
                         "tiny backbone)")
     p.add_argument("--category", type=float, default=0.0,
-                   help="add a head on the view grids naming each cell's category (shards with pair_cells), "
-                        "with this loss weight (stage 1; new, or added to --init)")
+                   help="add a head on the view grids naming the category of each cell that shows one "
+                        "(softmax; shards with pair_cells), with this loss weight (stage 1; new, or added to --init)")
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--grid-mask-queries", action="store_true",

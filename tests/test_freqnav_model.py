@@ -314,3 +314,23 @@ def test_route_info_weight_adds_the_routing_loss_to_stage_one_only() -> None:
     assert model.router.route.weight.grad.abs().sum() > 0
     control = model.set_stage(2).forward_train(batch)  # stage 2: the control losses alone
     assert float(control["total"].detach()) == pytest.approx(float((control["flow"] + control["stop"]).detach()), rel=1e-5)
+
+
+def test_category_loss_is_a_softmax_over_the_cells_that_show_one_category() -> None:
+    from flightapp.freqnav.model import category_loss
+
+    labels = torch.zeros(2, 16, 8, 6)
+    labels[0, 3, 4, 2] = 1  # one category: counts
+    labels[0, 5, 5, [1, 3]] = 1  # two objects meet in this cell: left out
+    labels[1, 9, 0, 4] = 1  # a sample without pair labels: left out
+    valid = torch.tensor([True, False])
+    logits = torch.zeros(2, 16, 8, 6, requires_grad=True)
+    loss = category_loss(logits, labels, valid)
+    assert math.isclose(float(loss.detach()), math.log(6), rel_tol=1e-6)  # uniform logits on the one cell that counts
+    loss.backward()
+    touched = logits.grad.abs().sum(-1).nonzero().tolist()
+    assert touched == [[0, 3, 4]]
+    right = torch.zeros(2, 16, 8, 6)
+    right[0, 3, 4, 2] = 20.0
+    assert float(category_loss(right, labels, valid)) < 1e-6
+    assert float(category_loss(logits, labels, torch.tensor([False, False]))) == 0.0

@@ -347,7 +347,7 @@ def test_the_category_head_is_added_to_an_init_and_its_loss_falls(dataset: Path,
         loss[steps] = float(model.set_stage(1).forward_train(batch)["category"].detach())
     before, after = load_file(str(base / "model.safetensors")), load_file(str(out / "model.safetensors"))
     assert sorted(set(after) - set(before)) == ["category_head.bias", "category_head.weight"]
-    assert loss[40] < 0.5 * loss[1]  # from about log 2 toward the few cells that show an object
+    assert loss[40] < 0.5 * loss[1]  # from about log 6 (six classes) on the cells that show one object
     with pytest.raises(UserError, match="--category must be"):
         main(["--data", str(dataset), "--out", str(tmp_path / "bad"), "--category", "-1"])
 

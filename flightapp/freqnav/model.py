@@ -75,10 +75,17 @@ class Prediction:
 
 
 def category_loss(logits: Tensor, labels: Tensor, valid: Tensor) -> Tensor:
-    """Per-cell, per-class binary cross-entropy over the samples with pair labels (0 when none has)."""
-    if not bool(valid.any()):
+    """Softmax cross-entropy on the cells that show exactly one category, over the samples with pair
+    labels (0 when no cell qualifies).
+
+    A per-class binary loss over every cell (session 23) let the many empty cells outweigh the few
+    object cells and learnt next to nothing; a softmax over the object cells must name the category.
+    """
+    cells = labels[valid].float()
+    single = cells.sum(-1) == 1
+    if not bool(single.any()):
         return logits.sum() * 0
-    return F.binary_cross_entropy_with_logits(logits[valid], labels[valid].float())
+    return F.cross_entropy(logits[valid][single], cells[single].argmax(-1))
 
 
 class FreqNavModel(nn.Module):
