@@ -333,4 +333,4 @@ def test_category_loss_is_a_softmax_over_the_cells_that_show_one_category() -> N
     right = torch.zeros(2, 16, 8, 6)
     right[0, 3, 4, 2] = 20.0
     assert float(category_loss(right, labels, valid)) < 1e-6
-    assert float(category_loss(logits, labels, torch.tensor([False, False]))) == 0.0
+    assert float(category_loss(right, labels, torch.tensor([False, False]))) == 0.0
