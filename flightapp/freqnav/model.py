@@ -81,11 +81,10 @@ def category_loss(logits: Tensor, labels: Tensor, valid: Tensor) -> Tensor:
     A per-class binary loss over every cell (session 23) let the many empty cells outweigh the few
     object cells and learnt next to nothing; a softmax over the object cells must name the category.
     """
-    cells = labels[valid].float()
-    single = cells.sum(-1) == 1
+    single = (labels.sum(-1) == 1) & valid[:, None, None]
     if not bool(single.any()):
         return logits.sum() * 0
-    return F.cross_entropy(logits[valid][single], cells[single].argmax(-1))
+    return F.cross_entropy(logits[single], labels[single].argmax(-1))
 
 
 class FreqNavModel(nn.Module):
