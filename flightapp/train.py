@@ -302,6 +302,7 @@ class TrainArgs:
     near_weight: float = 1.0  # stage 1 draws samples within the success radius W times as often
     grid_attention: bool = False  # add the self-attention block over the view grids (added to --init too)
     category: float = 0.0  # > 0: add the per-cell category head with this loss weight (config.category_weight)
+    ema: float = 0.0  # > 0: each stage ends on the exponential moving average of its weights, this decay
 
 
 def _init_config(init: Path) -> dict[str, Any]:
@@ -419,6 +420,7 @@ def train(args: TrainArgs) -> Path:
         opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
         if args.resume and state["step"] > 0:
             _load_opt(opt, out / "train_state.safetensors")
+        ema = _ema(model, args.ema, out / EMA_STATE if args.resume and state["step"] > 0 else None)
         net = model
         if distributed:
             net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -438,6 +440,8 @@ def train(args: TrainArgs) -> Path:
             losses["total"].backward()
             torch.nn.utils.clip_grad_norm_(params, 1.0)
             opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             state["step"] += 1
             if state["step"] % 25 == 0 or state["step"] == total:
                 rec = {k: round(float(v.detach()), 4) for k, v in losses.items()}
@@ -448,13 +452,16 @@ def train(args: TrainArgs) -> Path:
             done_here += 1
             budget_spent = args.stop_after is not None and done_here >= args.stop_after
             if rank == 0 and (state["step"] % args.save_every == 0 or state["step"] == total or budget_spent):
-                _save(model, opt, state, out, args, save_checkpoint)
+                _save(model, opt, state, out, args, save_checkpoint, ema)
             if budget_spent and state["step"] < total:
                 bar.close()
                 if distributed:
                     dist.destroy_process_group()
                 return out
         bar.close()
+        if ema is not None:
+            # What the next stage builds on (stage 2's frozen features) and what the checkpoint holds.
+            model.load_state_dict(ema.module.state_dict())
         state["stage"] += 1
         state["step"] = 0
         if rank == 0:
@@ -477,7 +484,26 @@ def _batch_indices(n: int, bs: int, seed: int, stage: int, step: int, rank: int,
     return order[start:start + bs] if start + bs <= n else order[:bs]
 
 
-def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_checkpoint) -> None:  # type: ignore[no-untyped-def]
+EMA_STATE = "train_state_ema.safetensors"
+
+
+def _ema(model, decay: float, resume_from: Path | None):  # type: ignore[no-untyped-def]
+    """The stage's weight average (torch's AveragedModel), or None without --ema; restored on a resume."""
+    if decay <= 0:
+        return None
+    from safetensors.torch import load_file
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay))
+    if resume_from is not None and resume_from.exists():
+        tensors = load_file(str(resume_from))
+        tensors["n_averaged"] = tensors["n_averaged"].reshape(())  # safetensors keeps no 0-d tensors
+        ema.load_state_dict(tensors)
+    return ema
+
+
+def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_checkpoint,  # type: ignore[no-untyped-def]
+          ema=None) -> None:
     from safetensors.torch import save_file
 
     meta = {"trained_by": "flightapp train", "preset": args.preset, "routed": model.config.routed, "seed": args.seed,
@@ -487,7 +513,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "new_lr": args.new_lr, "router_lr": args.router_lr, "negatives": args.negatives, "referents": args.referents,
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
             "joint": args.joint, "colour_synonyms": args.colour_synonyms, "near_weight": args.near_weight,
-            "category": args.category, "grid_attention": args.grid_attention,
+            "category": args.category, "grid_attention": args.grid_attention, "ema": args.ema,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -496,6 +522,9 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             for k, v in st.items():
                 tensors[f"{pid}.{k}"] = v.detach().reshape(-1).clone() if v.ndim == 0 else v.detach().clone()
         save_file(tensors, str(out / "train_state.safetensors"))
+    if ema is not None:
+        averaged = {k: v.detach().reshape(1) if v.ndim == 0 else v.detach().contiguous() for k, v in ema.state_dict().items()}
+        save_file(averaged, str(out / EMA_STATE))
     (out / "train_state.json").write_text(json.dumps(state))
 
 
@@ -566,6 +595,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--category", type=float, default=0.0,
                    help="add a head on the view grids naming the category of each cell that shows one "
                         "(softmax; shards with pair_cells), with this loss weight (stage 1; new, or added to --init)")
+    p.add_argument("--ema", type=float, default=0.0,
+                   help="keep an exponential moving average of the weights with this decay (e.g. 0.998); "
+                        "each stage ends on it (0 = off)")
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--grid-mask-queries", action="store_true",
@@ -607,6 +639,8 @@ def main(argv: list[str]) -> int:
         raise UserError("--near-weight must be in [1, 10]")
     if not (math.isfinite(a.category) and 0 <= a.category <= 10):
         raise UserError("--category must be in [0, 10]")
+    if not (math.isfinite(a.ema) and 0 <= a.ema < 1):
+        raise UserError("--ema must be in [0, 1)")
     if not 0 <= a.stop_referents <= 0.9:
         raise UserError("--stop-referents must be in [0, 0.9]")
     if a.router_lr is not None and not (math.isfinite(a.router_lr) and a.router_lr > 0):
@@ -631,7 +665,7 @@ def main(argv: list[str]) -> int:
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,
                      router_lr=a.router_lr, near_weight=a.near_weight, category=a.category,
-                     grid_attention=a.grid_attention)
+                     grid_attention=a.grid_attention, ema=a.ema)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -496,9 +496,10 @@ def test_grid_attention_is_added_to_an_init_as_the_identity_and_then_learns(data
         FreqNavConfig(backbone="qwen2.5-vl", grid_attention=True)
 
 
-def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None) -> dict[str, np.ndarray]:
+def run(dataset: Path, out: Path, resume: bool = False, stop_after: int | None = None,
+        ema: float = 0.0) -> dict[str, np.ndarray]:
     train(TrainArgs(dataset, out, stage1_steps=3, stage2_steps=3, batch_size=4, seed=0, save_every=100,
-                    resume=resume, threads=1, stop_after=stop_after))
+                    resume=resume, threads=1, stop_after=stop_after, ema=ema))
     return load_file(str(out / "model.safetensors"))
 
 
@@ -512,6 +513,22 @@ def test_training_is_deterministic_and_resumable(dataset: Path, tmp_path: Path) 
     c = run(dataset, tmp_path / "c", resume=True)
     assert all(np.allclose(a[k], c[k], atol=1e-6) for k in a)
     assert load_checkpoint(tmp_path / "c").config.routed
+
+
+def test_ema_ends_each_stage_on_the_weight_average_and_resumes_exactly(dataset: Path, tmp_path: Path) -> None:
+    plain = run(dataset, tmp_path / "plain")
+    # A decay of ~0 averages nothing in: the last iterate, i.e. the plain run's weights.
+    last = run(dataset, tmp_path / "last", ema=1e-12)
+    assert all(np.allclose(plain[k], last[k], atol=1e-6) for k in plain)
+    averaged = run(dataset, tmp_path / "avg", ema=0.5)
+    moved = [k for k in plain if not np.allclose(plain[k], averaged[k], atol=1e-6)]
+    assert any(k.startswith("backbone.") for k in moved)  # stage 1's average
+    assert any(k.startswith("action_head.") for k in moved)  # stage 2's
+    assert json.loads((tmp_path / "avg" / "meta.json").read_text())["ema"] == 0.5
+    # Stopped mid stage 1 and resumed: the average is restored with the optimiser, the same weights.
+    run(dataset, tmp_path / "resumed", stop_after=2, ema=0.5)
+    resumed = run(dataset, tmp_path / "resumed", resume=True, ema=0.5)
+    assert all(np.allclose(averaged[k], resumed[k], atol=1e-6) for k in averaged)
 
 
 def test_torchrun_ddp_with_two_gloo_processes(dataset: Path, tmp_path: Path, free_port) -> None:  # type: ignore[no-untyped-def]
