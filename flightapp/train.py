@@ -597,7 +597,7 @@ def main(argv: list[str]) -> int:
                         "(softmax; shards with pair_cells), with this loss weight (stage 1; new, or added to --init)")
     p.add_argument("--ema", type=float, default=0.0,
                    help="keep an exponential moving average of the weights with this decay (e.g. 0.998); "
-                        "each stage ends on it (0 = off)")
+                        "each stage ends on it (0 = off; it holds a second copy of the whole model)")
     p.add_argument("--grounded-source", choices=("head", "heatmap", "mask"),
                    help="what the policy's grounded signal comes from (default: the checkpoint's / head)")
     p.add_argument("--grid-mask-queries", action="store_true",
