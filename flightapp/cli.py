@@ -41,6 +41,12 @@ def _cmd_eval(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_compare(argv: list[str]) -> int:
+    from flightapp.compare import main
+
+    return main(argv)
+
+
 def _cmd_collect(argv: list[str]) -> int:
     from flightapp.collect import main
 
@@ -94,6 +100,7 @@ COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "collect": (_cmd_collect, "expert demonstrations (noise injection, DAgger) for training"),
     "train": (_cmd_train, "train FreqNav (stage 1 perception, stage 2 DiT + stop), resumable, torchrun-able"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
+    "compare": (_cmd_compare, "two eval reports episode by episode: who lands where, and a sign test"),
     "probe": (_cmd_probe, "open-loop check: does FreqNav ground the described object or only its category"),
     "serve": (_cmd_serve, "serve a policy to vehicles over the network (websockets + msgpack)"),
     "faults": (_cmd_faults, "fault-injection matrix: one short mission per fault, expected vs observed"),

@@ -18,9 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from flightapp.arguments import ArgumentParser
+from flightapp.compare import format_pair, paired_rows
 from flightapp.errors import UserError
 from flightapp.landing_check import LANDING_CHECKS
 from flightapp.workers import share_cores
+from mission.metrics import PairedComparison
 from mission.spec import MissionSpecError, Thresholds
 
 DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav", "oracle")
@@ -147,10 +149,14 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
         results = [EpisodeResult(d["stopped"], d["final_position"], d["trajectory"], d["target_position"],
                                  d["gt_path_length_m"], d["gt_end_position"], d["landing_error_m"]) for d in eps]
         rows[p] = aggregate(results)
-    return {"split": split, "episodes": episodes, "start_index": start_index, "prior": prior,
-            "stop_threshold": stop_threshold, "landing_check": landing_check, "rows": rows,
-            "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
-                                      key=lambda d: (d["policy"], d["index"]))}
+    report = {"split": split, "episodes": episodes, "start_index": start_index, "prior": prior,
+              "stop_threshold": stop_threshold, "landing_check": landing_check, "rows": rows,
+              "episodes_detail": sorted(({k: v for k, v in d.items() if k != "trajectory"} for d in done),
+                                        key=lambda d: (d["policy"], d["index"]))}
+    if len(policies) > 1:
+        # The table's SRs differ by whole episodes; which differences are more than the episodes drawn.
+        report["paired"] = paired_rows(report, "freqnav" if "freqnav" in policies else policies[0])
+    return report
 
 
 class _NoBar:
@@ -195,6 +201,9 @@ def format_table(report: dict[str, Any]) -> str:
         le = row["full"].get("landing_error")
         lines.append(f"{name:17s} | " + " | ".join(cells) + f" | {le:6.1f}" if le is not None else
                      f"{name:17s} | " + " | ".join(cells) + " |      -")
+    for name, pr in report.get("paired", {}).items():
+        c = PairedComparison(pr["both"], pr["only_reference"], pr["only_other"], pr["neither"], pr["p_value"])
+        lines.append(format_pair(pr["reference"], name, pr["n"], c))
     return "\n".join(lines)
 
 

@@ -63,14 +63,19 @@ def _flown(result: EpisodeResult) -> list[tuple[float, ...]]:
     return pts
 
 
+def episode_success(stopped: bool, final_position: Sequence[float], target_position: Sequence[float],
+                    success_radius_m: float = SUCCESS_RADIUS_M) -> bool:
+    """SR's test for one episode: it predicted stop within the success radius (3-D) of the target."""
+    return stopped and distance(final_position, target_position) <= success_radius_m
+
+
 def evaluate_episode(
     result: EpisodeResult,
     success_radius_m: float = SUCCESS_RADIUS_M,
     easy_max_gt_path_m: float = EASY_MAX_GT_PATH_M,
 ) -> EpisodeMetrics:
     flown = _flown(result)
-    to_target = distance(result.final_position, result.target_position)
-    success = result.stopped and to_target <= success_radius_m
+    success = episode_success(result.stopped, result.final_position, result.target_position, success_radius_m)
     oracle = success or any(distance(p, result.target_position) <= success_radius_m for p in flown)
     flown_len = path_length(flown)
     gt_len = max(result.gt_path_length_m - success_radius_m, 0.0)
@@ -117,13 +122,53 @@ def aggregate(
     }
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval for a success rate (fractions; z = 1.96: 95 %). It stays inside [0, 1] and
+    is not degenerate at 0 or n successes, which the normal approximation is on a 48-episode slice."""
+    if n <= 0 or not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n and n > 0, got {successes} of {n}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Two policies' successes on the same episodes: where they agree, where each alone succeeds, and
+    the exact two-sided sign test (McNemar's exact test) on the episodes where they disagree."""
+
+    both: int
+    only_a: int
+    only_b: int
+    neither: int
+    p_value: float  # chance of a split at least this uneven among the disagreements if A and B were equal
+
+
+def paired_comparison(a: Sequence[bool], b: Sequence[bool]) -> PairedComparison:
+    """Compare success flags of two policies episode by episode (a[i] and b[i]: the same episode)."""
+    if len(a) != len(b):
+        raise ValueError(f"paired comparison needs the same episodes, got {len(a)} and {len(b)}")
+    both = sum(x and y for x, y in zip(a, b, strict=True))
+    only_a = sum(x and not y for x, y in zip(a, b, strict=True))
+    only_b = sum(y and not x for x, y in zip(a, b, strict=True))
+    n = only_a + only_b
+    # Under equal policies each disagreement falls either way with probability 1/2.
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2.0 ** n
+    return PairedComparison(both, only_a, only_b, len(a) - both - only_a - only_b, min(1.0, 2.0 * tail))
+
+
 __all__ = [
     "EASY_MAX_GT_PATH_M",
     "SUCCESS_RADIUS_M",
     "EpisodeMetrics",
     "EpisodeResult",
+    "PairedComparison",
     "aggregate",
     "distance",
+    "episode_success",
     "evaluate_episode",
+    "paired_comparison",
     "path_length",
+    "wilson_interval",
 ]

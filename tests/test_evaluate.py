@@ -26,6 +26,11 @@ def test_eval_scores_the_oracle_and_blind_flight_apart(tmp_path: Path) -> None:
     assert fixed["full"]["sr"] == 0.0 and fixed["full"]["ne"] > 20.0
     detail = {d["policy"]: d for d in report["episodes_detail"]}
     assert detail["oracle"]["stopped"] and not detail["fixed"]["stopped"]
+    # Without freqnav in the run the first policy is the reference of the paired footer.
+    assert report["paired"] == {"fixed": {"reference": "oracle", "n": 1, "both": 0, "only_reference": 1,
+                                          "only_other": 0, "neither": 0, "p_value": 1.0}}
+    assert ("oracle vs fixed on the same 1 episodes: both succeed 0, only oracle 1, only fixed 0, neither 0; "
+            "sign test p = 1") in proc.stdout
 
 
 def test_eval_bad_arguments_are_one_line_errors() -> None:

@@ -111,3 +111,35 @@ def test_aggregate_empty_rows():
     assert rows["hard"] == {"n": 0, "sr": None, "osr": None, "spl": None, "ne": None, "landing_error": None}
     assert rows["full"]["landing_error"] is None
     assert aggregate([])["full"]["n"] == 0
+
+
+def test_wilson_interval_known_values_and_edges():
+    from mission.metrics import wilson_interval
+
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(0, 48)
+    assert lo == pytest.approx(0.0, abs=1e-12) and 0.05 < hi < 0.1  # not the normal approximation's [0, 0]
+    lo, hi = wilson_interval(48, 48)
+    assert hi == pytest.approx(1.0) and 0.9 < lo < 0.95
+    assert wilson_interval(125, 144)[0] < 125 / 144 < wilson_interval(125, 144)[1]
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def test_paired_comparison_counts_and_exact_sign_test():
+    from mission.metrics import paired_comparison
+
+    a = [True] * 10 + [False] * 6 + [True, False]
+    b = [True] * 10 + [True] * 6 + [False, False]
+    c = paired_comparison(a, b)
+    assert (c.both, c.only_a, c.only_b, c.neither) == (10, 1, 6, 1)
+    # 1 of 7 disagreements for A: 2 * (C(7,0) + C(7,1)) / 2^7 = 16 / 128.
+    assert c.p_value == pytest.approx(0.125)
+    assert paired_comparison(b, a).p_value == pytest.approx(0.125)  # symmetric
+    assert paired_comparison([False] * 6, [True] * 6).p_value == pytest.approx(2 / 64)
+    # Agreement everywhere, or disagreements split evenly: no evidence of a difference.
+    assert paired_comparison(a, a).p_value == 1.0
+    assert paired_comparison([True, False], [False, True]).p_value == 1.0
+    with pytest.raises(ValueError):
+        paired_comparison([True], [True, False])
