@@ -154,7 +154,7 @@ def paired_comparison(a: Sequence[bool], b: Sequence[bool]) -> PairedComparison:
     only_b = sum(y and not x for x, y in zip(a, b, strict=True))
     n = only_a + only_b
     # Under equal policies each disagreement falls either way with probability 1/2.
-    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2.0 ** n
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1)) / 2 ** n  # int / int: exact for any n
     return PairedComparison(both, only_a, only_b, len(a) - both - only_a - only_b, min(1.0, 2.0 * tail))
 
 
