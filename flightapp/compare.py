@@ -35,6 +35,12 @@ def format_pair(name_a: str, name_b: str, n: int, c: PairedComparison) -> str:
             f"only {name_b} {c.only_b}, neither {c.neither}; sign test p = {c.p_value:.2g}")
 
 
+def paired_line(name: str, row: dict[str, Any]) -> str:
+    """format_pair for one entry of a report's `paired` (as paired_rows writes it)."""
+    c = PairedComparison(row["both"], row["only_reference"], row["only_other"], row["neither"], row["p_value"])
+    return format_pair(row["reference"], name, row["n"], c)
+
+
 def paired_rows(report: dict[str, Any], reference: str) -> dict[str, dict[str, Any]]:
     """The reference policy against every other policy of one evaluation (the same episodes by construction)."""
     ref = successes(report, reference)
@@ -64,12 +70,12 @@ def _load(paths: list[str]) -> list[dict[str, Any]]:
 
 
 def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, str, dict[int, bool]]:
-    """(split, prior, policy, index -> success) of one side, its files joined."""
+    """(split, 'prior P, landing check C', policy, index -> success) of one side, its files joined."""
     reports = _load(paths)
     keys = {(r["split"], r.get("prior", "benchmark"), r.get("landing_check", "none")) for r in reports}
     if len(keys) > 1:
         raise UserError(f"--{label}: the files are of different splits, priors or landing checks: {sorted(keys)}")
-    names = {d["policy"] for r in reports for d in r["episodes_detail"]}
+    names = {d.get("policy") for r in reports for d in r["episodes_detail"] if isinstance(d, dict) and isinstance(d.get("policy"), str)}
     if policy is None:
         if len(names) != 1:
             raise UserError(f"--{label}: the files hold {', '.join(sorted(names))}; name one with --policy-{label}")
@@ -77,10 +83,13 @@ def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, s
     elif policy not in names:
         raise UserError(f"--{label}: no episodes of policy {policy!r} (the files hold {', '.join(sorted(names))})")
     flags: dict[int, bool] = {}
-    for r in reports:
-        flags.update(successes(r, policy))
+    for path, r in zip(paths, reports, strict=True):
+        try:
+            flags.update(successes(r, policy))
+        except (KeyError, TypeError, ValueError) as e:
+            raise UserError(f"{path}: an episode entry cannot be read (missing or bad {e})") from None
     split, prior, check = keys.pop()
-    return split, f"{prior}, landing check {check}", policy, flags
+    return split, f"prior {prior}, landing check {check}", policy, flags
 
 
 def main(argv: list[str]) -> int:
@@ -100,7 +109,7 @@ def main(argv: list[str]) -> int:
     if not idx:
         raise UserError("the two sides share no episode index")
     c = paired_comparison([a[i] for i in idx], [b[i] for i in idx])
-    print(f"split {split_a}, prior {how_a}, {len(idx)} shared episodes ({idx[0]}..{idx[-1]})")
+    print(f"split {split_a}, {how_a}, {len(idx)} shared episodes ({idx[0]}..{idx[-1]})")
     print(f"{args.name_a} ({pol_a}): {sr_interval([a[i] for i in idx])}")
     print(f"{args.name_b} ({pol_b}): {sr_interval([b[i] for i in idx])}")
     print(format_pair(args.name_a, args.name_b, len(idx), c))

@@ -18,11 +18,10 @@ from pathlib import Path
 from typing import Any
 
 from flightapp.arguments import ArgumentParser
-from flightapp.compare import format_pair, paired_rows
+from flightapp.compare import paired_line, paired_rows
 from flightapp.errors import UserError
 from flightapp.landing_check import LANDING_CHECKS
 from flightapp.workers import share_cores
-from mission.metrics import PairedComparison
 from mission.spec import MissionSpecError, Thresholds
 
 DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav", "oracle")
@@ -201,9 +200,7 @@ def format_table(report: dict[str, Any]) -> str:
         le = row["full"].get("landing_error")
         lines.append(f"{name:17s} | " + " | ".join(cells) + f" | {le:6.1f}" if le is not None else
                      f"{name:17s} | " + " | ".join(cells) + " |      -")
-    for name, pr in report.get("paired", {}).items():
-        c = PairedComparison(pr["both"], pr["only_reference"], pr["only_other"], pr["neither"], pr["p_value"])
-        lines.append(format_pair(pr["reference"], name, pr["n"], c))
+    lines += [paired_line(name, pr) for name, pr in report.get("paired", {}).items()]
     return "\n".join(lines)
 
 

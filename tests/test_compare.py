@@ -58,3 +58,7 @@ def test_compare_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
     proc = flightapp("compare", "--a", a, "--b", str(two), "--policy-b", "baseline")
     assert proc.returncode == 0 and "only A 1, only B 0" in proc.stdout, proc.stdout + proc.stderr
     assert_one_line_error(flightapp("compare", "--a", a, "--b", str(two), "--policy-b", "oracle"), "oracle")
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({"split": "seen", "rows": {},
+                                  "episodes_detail": [{"policy": "freqnav", "index": 0, "final_position": TARGET}]}))
+    assert_one_line_error(flightapp("compare", "--a", a, "--b", str(broken)), "broken.json", "stopped")
