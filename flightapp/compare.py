@@ -75,7 +75,8 @@ def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, s
     keys = {(r["split"], r.get("prior", "benchmark"), r.get("landing_check", "none")) for r in reports}
     if len(keys) > 1:
         raise UserError(f"--{label}: the files are of different splits, priors or landing checks: {sorted(keys)}")
-    names = {d.get("policy") for r in reports for d in r["episodes_detail"] if isinstance(d, dict) and isinstance(d.get("policy"), str)}
+    names = {d["policy"] for r in reports for d in r["episodes_detail"]
+             if isinstance(d, dict) and isinstance(d.get("policy"), str)}
     if policy is None:
         if len(names) != 1:
             raise UserError(f"--{label}: the files hold {', '.join(sorted(names))}; name one with --policy-{label}")
