@@ -301,6 +301,7 @@ class TrainArgs:
     joint: bool = False  # stage 1 trains everything on all losses (model stage 0), so the action losses shape perception
     near_weight: float = 1.0  # stage 1 draws samples within the success radius W times as often
     grid_attention: bool = False  # add the self-attention block over the view grids (added to --init too)
+    size_view: bool = False  # add the size-normalised second look at the down view (added to --init too)
     category: float = 0.0  # > 0: add the per-cell category head with this loss weight (config.category_weight)
     ema: float = 0.0  # > 0: each stage ends on the exponential moving average of its weights, this decay
 
@@ -370,6 +371,8 @@ def train(args: TrainArgs) -> Path:
             changes["category_weight"] = args.category
         if args.grid_attention:
             changes["grid_attention"] = True
+        if args.size_view:
+            changes["size_view"] = True
         if args.init is not None:
             from safetensors import safe_open
 
@@ -514,6 +517,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "stop_referents": args.stop_referents, "referent_contrast": args.referent_contrast,
             "joint": args.joint, "colour_synonyms": args.colour_synonyms, "near_weight": args.near_weight,
             "category": args.category, "grid_attention": args.grid_attention, "ema": args.ema,
+            "size_view": args.size_view,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -592,6 +596,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--grid-attention", action="store_true",
                    help="add self-attention over each view's 8 x 8 cells after the CNN (new, or added to --init; "
                         "tiny backbone)")
+    p.add_argument("--size-view", action="store_true",
+                   help="add a second look at the down view magnified so the named noun's typical size is "
+                        "always the same in pixels (new, or added to --init; tiny backbone)")
     p.add_argument("--category", type=float, default=0.0,
                    help="add a head on the view grids naming the category of each cell that shows one "
                         "(softmax; shards with pair_cells), with this loss weight (stage 1; new, or added to --init)")
@@ -665,7 +672,7 @@ def main(argv: list[str]) -> int:
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,
                      router_lr=a.router_lr, near_weight=a.near_weight, category=a.category,
-                     grid_attention=a.grid_attention, ema=a.ema)
+                     grid_attention=a.grid_attention, ema=a.ema, size_view=a.size_view)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

@@ -10,7 +10,8 @@ import torch
 
 from flightapp.freqnav.config import tiny
 from flightapp.freqnav.model import FreqNavModel
-from flightapp.freqnav.size_lexicon import SIZES_M, size_features, size_word
+from flightapp.freqnav.backbones import magnify
+from flightapp.freqnav.size_lexicon import SIZES_M, size_features, size_word, view_zoom
 from sim.scenario import _DIRECTION_TEMPLATES, _TEMPLATES, make_instruction
 from sim.world import ALL_CATEGORY_SIZES
 
@@ -85,3 +86,52 @@ def test_the_altitude_column_reaches_the_tokens_and_the_state_is_required() -> N
             model.backbone.encode_text(texts)
     with pytest.raises(ValueError, match="needs size_lexicon"):
         tiny(size_altitude=True)
+
+
+def test_the_size_view_zoom_puts_the_named_length_at_the_same_pixel_count() -> None:
+    texts = ["land on the red bus", "land on the red bus", "land on the blue bicycle", "fly north and land"]
+    altitude = np.array([20.0, 10.0, 20.0, 20.0])
+    zoom = view_zoom(texts, altitude, focal_px=112.0, length_px=42.0)
+    for i in range(3):
+        length, _, height = SIZES_M[size_word(texts[i])]
+        native_px = length * 112.0 / (altitude[i] - height)
+        assert math.isclose(native_px * zoom[i], 42.0, rel_tol=1e-5)
+    assert zoom[1] < zoom[0] < 1.0 < zoom[2]  # lower is larger in the view; a bicycle is magnified
+    assert zoom[3] == 1.0  # no sized noun: the native view
+
+
+def test_magnify_scales_about_the_centre_and_undoes_itself() -> None:
+    img = torch.zeros(1, 1, 224, 224)
+    img[0, 0, 110:114, 72:152] = 1.0  # an 80 px bar through the centre
+    out = magnify(img, torch.tensor([0.525]))
+    cols = (out[0, 0, 112] > 0.5).nonzero().flatten()
+    assert int(cols.max() - cols.min() + 1) == 42 and abs(float(cols.float().mean()) - 111.5) < 1.0
+    ramp = torch.linspace(0.0, 1.0, 224).expand(1, 1, 224, 224)  # bilinear sampling is exact on it
+    back = magnify(magnify(ramp, torch.tensor([2.0])), torch.tensor([0.5]))
+    assert torch.allclose(back[0, 0, 60:164, 60:164], ramp[0, 0, 60:164, 60:164], atol=1e-5)
+    assert magnify(img, torch.tensor([0.5]))[0, 0, :40].abs().max() == 0  # beyond the native view: zeros
+
+
+def test_the_size_view_starts_as_the_identity_needs_the_state_and_reaches_only_the_down_view() -> None:
+    torch.manual_seed(0)
+    plain = FreqNavModel(tiny(film=True)).eval()
+    viewed = FreqNavModel(tiny(film=True, size_view=True)).eval()
+    assert set(viewed.state_dict()) - set(plain.state_dict()) == {
+        k for k in viewed.state_dict() if k.startswith("backbone.vision.size_view.")}
+    viewed.load_state_dict(plain.state_dict(), strict=False)
+    texts = ["land on the red bus", "land on the orange boat"]
+    state = torch.zeros(2, 6)
+    state[:, 0] = torch.tensor([12.0, 25.0]) / 30.0
+    stacked = torch.randint(0, 256, (2, 448, 224, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        a = plain.backbone.encode_vision(stacked, plain.backbone.encode_text(texts, state))
+        text = viewed.backbone.encode_text(texts, state)
+        b = viewed.backbone.encode_vision(stacked, text)
+        assert all(torch.equal(x, y) for x, y in zip(a, b))  # zero-initialised: a checkpoint keeps its behaviour
+        torch.nn.init.normal_(viewed.backbone.vision.size_view.out.weight)
+        c = viewed.backbone.encode_vision(stacked, text)
+        assert torch.equal(c[0], a[0]) and not torch.allclose(c[1], a[1])  # the front grid is untouched
+        with pytest.raises(ValueError, match="size_view needs the UAV state"):
+            viewed.backbone.encode_text(texts)
+    with pytest.raises(ValueError, match="size_view is for the tiny backbone"):
+        tiny(backbone="qwen2.5-vl", size_view=True)

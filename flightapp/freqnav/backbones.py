@@ -20,7 +20,7 @@ from torch import Tensor, nn
 
 from flightapp.freqnav.config import GRID, FreqNavConfig
 from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_FEATURE_DIM
-from flightapp.freqnav.size_lexicon import size_features
+from flightapp.freqnav.size_lexicon import size_features, view_zoom
 from flightapp.policy import STATE_ALTITUDE_SCALE_M
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -33,6 +33,7 @@ class TextFeatures(NamedTuple):
     tokens: Tensor  # (B, L, H) instruction token embeddings at the backbone width
     mask: Tensor  # (B, L) bool, True = real token
     pooled: Tensor  # (B, text_dim) e_g, the target-text embedding the router projects
+    zoom: Tensor | None = None  # (B,) the size view's magnification (config.size_view), else None
 
 
 class Backbone(Protocol):
@@ -132,6 +133,16 @@ class TextFiLM(nn.Module):
         return out
 
 
+def _run_film(layers: nn.Sequential, x: Tensor, film: list[tuple[Tensor, Tensor]]) -> Tensor:
+    """The layers in order, FiLM (popped from ``film``) right after each GroupNorm, before its activation."""
+    for layer in layers:
+        x = layer(x)
+        if film and isinstance(layer, nn.GroupNorm):
+            gamma, beta = film.pop(0)
+            x = x * (1 + gamma) + beta
+    return x
+
+
 class TinyVisionEncoder(nn.Module):
     """Small CNN shared by both views: patchify conv, stride-2 stages, residual refine -> (8, 8, H).
 
@@ -156,15 +167,7 @@ class TinyVisionEncoder(nn.Module):
                                     nn.GroupNorm(8, config.hidden), nn.GELU())
         self.film = TextFiLM(config.hidden, (*chans[1:], config.hidden), config.seq_heads) if config.film else None
         self.grid_attention = GridAttention(config.hidden, config.seq_heads) if config.grid_attention else None
-
-    def _run(self, layers: nn.Sequential, x: Tensor, film: list[tuple[Tensor, Tensor]]) -> Tensor:
-        """The layers in order, FiLM right after each GroupNorm (before its activation)."""
-        for layer in layers:
-            x = layer(x)
-            if film and isinstance(layer, nn.GroupNorm):
-                gamma, beta = film.pop(0)
-                x = x * (1 + gamma) + beta
-        return x
+        self.size_view = SizeView(config.hidden, config.seq_heads) if config.size_view else None
 
     def forward(self, stacked: Tensor, text: TextFeatures | None = None) -> tuple[Tensor, Tensor]:
         b = stacked.shape[0]
@@ -178,8 +181,12 @@ class TinyVisionEncoder(nn.Module):
             if text is None:
                 raise ValueError("this backbone is FiLM-conditioned: encode_vision needs the instruction's TextFeatures")
             film = [(torch.cat([g, g]), torch.cat([bt, bt])) for g, bt in self.film(text)]  # both views
-        f = self._run(self.stem, views, film)
-        f = (f + self._run(self.refine, f, film)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
+        f = _run_film(self.stem, views, film)
+        f = (f + _run_film(self.refine, f, film)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
+        if self.size_view is not None:
+            if text is None or text.zoom is None:
+                raise ValueError("size_view needs the instruction's TextFeatures with the zoom (encode_text with state)")
+            f = torch.cat([f[:b], f[b:] + self.size_view(views[b:], text)])
         if self.grid_attention is not None:
             f = self.grid_attention(f)
         return f[:b], f[b:]
@@ -203,6 +210,41 @@ class GridAttention(nn.Module):
         y = self.norm(x) + self.pos
         y, _ = self.attn(y, y, y, need_weights=False)
         return (x + self.out(y)).reshape(n, rows, cols, h)
+
+
+class SizeView(nn.Module):
+    """The down view magnified so that the named size is always config.size_view_px long (``text.zoom``),
+    read by a small FiLM-conditioned CNN at 16 x 16 cells; its features are sampled back at the native
+    view's 8 x 8 cell centres (zeros where the magnified view does not reach) and projected by a
+    zero-initialised linear map, so a new branch changes nothing until it learns."""
+
+    def __init__(self, hidden: int, heads: int) -> None:
+        super().__init__()
+        # 7 px patches on 224 -> 32 x 32, then stride 2 -> 16 x 16; receptive field ~77 px, the named
+        # length (42 px) and its surroundings
+        self.stem = nn.Sequential(nn.Conv2d(3, 32, 7, stride=7), nn.GELU(),
+                                  nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.GELU(),
+                                  nn.Conv2d(64, hidden, 3, padding=1), nn.GroupNorm(8, hidden), nn.GELU(),
+                                  nn.Conv2d(hidden, hidden, 3, padding=1), nn.GroupNorm(8, hidden), nn.GELU())
+        self.film = TextFiLM(hidden, (64, hidden, hidden), heads)
+        self.out = _zero_linear(hidden, hidden)
+
+    def forward(self, down: Tensor, text: TextFeatures) -> Tensor:
+        """(B, 3, 224, 224) normalised down view -> (B, 8, 8, H) to add to its grid."""
+        assert text.zoom is not None
+        zoom = text.zoom.to(down.dtype)
+        x = _run_film(self.stem, magnify(down, zoom), self.film(text))
+        return self.out(magnify(x, 1.0 / zoom, size=(GRID, GRID)).permute(0, 2, 3, 1))
+
+
+def magnify(x: Tensor, zoom: Tensor, size: tuple[int, int] | None = None) -> Tensor:
+    """(B, C, H, W) images magnified about their centres by ``zoom`` (B,), bilinear, zeros outside,
+    sampled onto ``size`` (default: the input's); zoom < 1 shrinks (a zoom of 1 / z undoes z)."""
+    n = x.shape[0]
+    theta = torch.zeros(n, 2, 3, device=x.device, dtype=x.dtype)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1.0 / zoom
+    grid = F.affine_grid(theta, [n, x.shape[1], *(size or x.shape[-2:])], align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 def _zero_linear(n_in: int, n_out: int) -> nn.Linear:
@@ -269,7 +311,14 @@ class TinyBackbone(nn.Module):
                 altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
             size = torch.from_numpy(size_features(instructions, altitude)).to(dev, dtype)
             tokens = tokens + self.size_lexicon(size)[:, None, :]
-        return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype))
+        zoom = None
+        if self.config.size_view:
+            if state is None:
+                raise ValueError("size_view needs the UAV state (its altitude) to encode the text")
+            altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
+            zoom = torch.from_numpy(view_zoom(instructions, altitude, self.config.down_focal_px,
+                                              self.config.size_view_px)).to(dev, dtype)
+        return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype), zoom)
 
     def forward_sequence(self, visual: Tensor, text: TextFeatures, queries: Tensor) -> Tensor:
         b, nv, nq = visual.shape[0], visual.shape[1], queries.shape[1]

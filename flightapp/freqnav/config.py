@@ -62,6 +62,16 @@ class FreqNavConfig:
     # at 12 m up) nor tell it from a truck (79 px) by extent; attention lets every cell see the others.
     # Its output projection starts at zero (identity), so it can be added to a trained checkpoint.
     grid_attention: bool = False
+    # Not in the preprint: a second look at the down view, magnified about its centre so that the
+    # named noun's typical length (size lexicon) at the current altitude spans size_view_px pixels.
+    # A small CNN reads it; its features, warped back onto the 8 x 8 grid, are added to the down
+    # view's cells through a zero-initialised projection (so it can be added to a trained checkpoint).
+    # In that view the named thing is always the same size, so "this blob is the named size" is one
+    # pattern to learn for every noun, including one never flown to (the tiny CNN's failures are
+    # same-colour objects of another size, which in the native view differ only with the altitude).
+    size_view: bool = False
+    size_view_px: float = 42.0  # 1.5 grid cells
+    down_focal_px: float = 112.0  # the down camera's focal length at 224 px (90 deg, sim/camera.py)
 
     # Qwen2.5-VL backbone
     qwen_path: str | None = None  # local checkpoint directory; None = random weights from qwen_overrides
@@ -157,6 +167,10 @@ class FreqNavConfig:
             raise ValueError("size_lexicon is for the tiny backbone (a pretrained VLM knows sizes)")
         if self.size_altitude and not self.size_lexicon:
             raise ValueError("size_altitude scales the size lexicon: it needs size_lexicon")
+        if self.size_view and self.backbone != "tiny":
+            raise ValueError("size_view is for the tiny backbone (a pretrained VLM knows sizes)")
+        if not self.size_view_px > 0 or not self.down_focal_px > 0:
+            raise ValueError("size_view_px and down_focal_px must be positive")
 
     # derived shapes -------------------------------------------------------------------------
     @property

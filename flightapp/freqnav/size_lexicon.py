@@ -66,6 +66,7 @@ SIZES_M: dict[str, tuple[float, float, float]] = {
 _CENTRE_M = (4.0, 2.0, 2.0)
 FEATURE_DIM = 4  # log length, width, height about _CENTRE_M, and a "a sized noun was named" flag
 MIN_ALTITUDE_M = 1.0  # on the ground the log would run away; nothing is measured from there
+ZOOM_RANGE = (1 / 8, 8.0)  # beyond this the magnified view is a few pixels, or one pixel blown up
 _WORD = re.compile(r"[a-z]+")
 
 
@@ -91,4 +92,19 @@ def size_features(instructions: list[str], altitude_m: np.ndarray | None = None)
             out[i, 3] = 1.0
     if altitude_m is not None:
         out[:, FEATURE_DIM] = np.log(np.maximum(np.asarray(altitude_m, np.float64), MIN_ALTITUDE_M) / 20.0)
+    return out
+
+
+def view_zoom(instructions: list[str], altitude_m: np.ndarray, focal_px: float, length_px: float) -> np.ndarray:
+    """(B,) float32 magnification of a nadir view about its centre that makes the named noun's typical
+    length span ``length_px`` pixels at this altitude (its top face, altitude minus its typical height,
+    is what the camera sees); 1 where the instruction names no sized noun."""
+    alt = np.asarray(altitude_m, np.float64).reshape(-1)
+    out = np.ones(len(instructions), np.float32)
+    for i, text in enumerate(instructions):
+        word = size_word(text)
+        if word is not None:
+            length, _, height = SIZES_M[word]
+            px = length * focal_px / max(alt[i] - height, MIN_ALTITUDE_M)
+            out[i] = float(np.clip(length_px / px, *ZOOM_RANGE))
     return out
