@@ -127,7 +127,7 @@ def test_the_size_view_starts_as_the_identity_needs_the_state_and_reaches_only_t
         a = plain.backbone.encode_vision(stacked, plain.backbone.encode_text(texts, state))
         text = viewed.backbone.encode_text(texts, state)
         b = viewed.backbone.encode_vision(stacked, text)
-        assert all(torch.equal(x, y) for x, y in zip(a, b))  # zero-initialised: a checkpoint keeps its behaviour
+        assert all(torch.equal(x, y) for x, y in zip(a, b))  # zero-initialised: a checkpoint flies as before
         torch.nn.init.normal_(viewed.backbone.vision.size_view.out.weight)
         c = viewed.backbone.encode_vision(stacked, text)
         assert torch.equal(c[0], a[0]) and not torch.allclose(c[1], a[1])  # the front grid is untouched

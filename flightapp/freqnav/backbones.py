@@ -14,6 +14,7 @@ import functools
 import os
 from typing import NamedTuple, Protocol
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -185,7 +186,7 @@ class TinyVisionEncoder(nn.Module):
         f = (f + _run_film(self.refine, f, film)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
         if self.size_view is not None:
             if text is None or text.zoom is None:
-                raise ValueError("size_view needs the instruction's TextFeatures with the zoom (encode_text with state)")
+                raise ValueError("size_view needs the TextFeatures' zoom: encode_text with the state")
             f = torch.cat([f[:b], f[b:] + self.size_view(views[b:], text)])
         if self.grid_attention is not None:
             f = self.grid_attention(f)
@@ -245,6 +246,11 @@ def magnify(x: Tensor, zoom: Tensor, size: tuple[int, int] | None = None) -> Ten
     theta[:, 0, 0] = theta[:, 1, 1] = 1.0 / zoom
     grid = F.affine_grid(theta, [n, x.shape[1], *(size or x.shape[-2:])], align_corners=False)
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
+def _altitude_m(state: Tensor) -> np.ndarray:
+    """(B,) altitude in metres from the UAV state rows (Observation.state_vector())."""
+    return state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
 
 
 def _zero_linear(n_in: int, n_out: int) -> nn.Linear:
@@ -308,15 +314,14 @@ class TinyBackbone(nn.Module):
             if self.config.size_altitude:
                 if state is None:
                     raise ValueError("size_altitude needs the UAV state (its altitude) to encode the text")
-                altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
+                altitude = _altitude_m(state)
             size = torch.from_numpy(size_features(instructions, altitude)).to(dev, dtype)
             tokens = tokens + self.size_lexicon(size)[:, None, :]
         zoom = None
         if self.config.size_view:
             if state is None:
                 raise ValueError("size_view needs the UAV state (its altitude) to encode the text")
-            altitude = state[:, 0].detach().float().cpu().numpy() * STATE_ALTITUDE_SCALE_M
-            zoom = torch.from_numpy(view_zoom(instructions, altitude, self.config.down_focal_px,
+            zoom = torch.from_numpy(view_zoom(instructions, _altitude_m(state), self.config.down_focal_px,
                                               self.config.size_view_px)).to(dev, dtype)
         return TextFeatures(tokens, mask.to(dev), pooled.to(dev, dtype), zoom)
 

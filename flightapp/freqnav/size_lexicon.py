@@ -95,7 +95,8 @@ def size_features(instructions: list[str], altitude_m: np.ndarray | None = None)
     return out
 
 
-def view_zoom(instructions: list[str], altitude_m: np.ndarray, focal_px: float, length_px: float) -> np.ndarray:
+def view_zoom(instructions: list[str], altitude_m: np.ndarray, focal_px: float,
+              length_px: float) -> np.ndarray:
     """(B,) float32 magnification of a nadir view about its centre that makes the named noun's typical
     length span ``length_px`` pixels at this altitude (its top face, altitude minus its typical height,
     is what the camera sees); 1 where the instruction names no sized noun."""
