@@ -185,8 +185,6 @@ class TinyVisionEncoder(nn.Module):
         f = _run_film(self.stem, views, film)
         f = (f + _run_film(self.refine, f, film)).permute(0, 2, 3, 1)  # (2B, 8, 8, H)
         if self.size_view is not None:
-            if text is None or text.zoom is None:
-                raise ValueError("size_view needs the TextFeatures' zoom: encode_text with the state")
             f = torch.cat([f[:b], f[b:] + self.size_view(views[b:], text)])
         if self.grid_attention is not None:
             f = self.grid_attention(f)
@@ -230,9 +228,10 @@ class SizeView(nn.Module):
         self.film = TextFiLM(hidden, (64, hidden, hidden), heads)
         self.out = _zero_linear(hidden, hidden)
 
-    def forward(self, down: Tensor, text: TextFeatures) -> Tensor:
+    def forward(self, down: Tensor, text: TextFeatures | None) -> Tensor:
         """(B, 3, 224, 224) normalised down view -> (B, 8, 8, H) to add to its grid."""
-        assert text.zoom is not None
+        if text is None or text.zoom is None:
+            raise ValueError("size_view needs the TextFeatures' zoom: encode_text with the state")
         zoom = text.zoom.to(down.dtype)
         x = _run_film(self.stem, magnify(down, zoom), self.film(text))
         return self.out(magnify(x, 1.0 / zoom, size=(GRID, GRID)).permute(0, 2, 3, 1))
