@@ -59,6 +59,12 @@ def _cmd_train(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_pretrain_size_view(argv: list[str]) -> int:
+    from flightapp.size_view_pretrain import main
+
+    return main(argv)
+
+
 def _cmd_probe(argv: list[str]) -> int:
     from flightapp.grounding_probe import main
 
@@ -99,6 +105,8 @@ COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "mission": (_cmd_mission, 'fly a mission: flightapp mission "land on the red truck"'),
     "collect": (_cmd_collect, "expert demonstrations (noise injection, DAgger) for training"),
     "train": (_cmd_train, "train FreqNav (stage 1 perception, stage 2 DiT + stop), resumable, torchrun-able"),
+    "pretrain-size-view": (_cmd_pretrain_size_view, "pretrain the size view (train --size-view-init) on "
+                           "rendered object views"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
     "compare": (_cmd_compare, "two eval reports episode by episode: who lands where, and a sign test"),
     "probe": (_cmd_probe, "open-loop check: does FreqNav ground the described object or only its category"),

@@ -302,6 +302,7 @@ class TrainArgs:
     near_weight: float = 1.0  # stage 1 draws samples within the success radius W times as often
     grid_attention: bool = False  # add the self-attention block over the view grids (added to --init too)
     size_view: bool = False  # add the size-normalised second look at the down view (added to --init too)
+    size_view_init: Path | None = None  # its CNN and FiLM from flightapp pretrain-size-view, frozen
     category: float = 0.0  # > 0: add the per-cell category head with this loss weight (config.category_weight)
     ema: float = 0.0  # > 0: each stage ends on the exponential moving average of its weights, this decay
 
@@ -371,8 +372,10 @@ def train(args: TrainArgs) -> Path:
             changes["category_weight"] = args.category
         if args.grid_attention:
             changes["grid_attention"] = True
-        if args.size_view:
+        if args.size_view or args.size_view_init:
             changes["size_view"] = True
+        if args.size_view_init:
+            changes["size_view_frozen"] = True
         if args.init is not None:
             from safetensors import safe_open
 
@@ -382,6 +385,11 @@ def train(args: TrainArgs) -> Path:
                 raise UserError(f"--size-altitude widens the size lexicon {args.init} already has: "
                                 "start from a checkpoint without it")
             model = load_checkpoint(args.init, config_changes=changes or None)
+            if args.size_view_init:
+                from flightapp.freqnav.checkpoint import read_meta
+                from flightapp.size_view_pretrain import load_size_view
+
+                load_size_view(model, args.size_view_init, read_meta(args.init).get("sha256"))
             with safe_open(str(args.init / "model.safetensors"), framework="pt") as f:
                 new_names = set(model.state_dict()) - set(f.keys()) - model.extra_weight_exclusions()
         elif args.preset not in PRESETS:
@@ -518,6 +526,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
             "joint": args.joint, "colour_synonyms": args.colour_synonyms, "near_weight": args.near_weight,
             "category": args.category, "grid_attention": args.grid_attention, "ema": args.ema,
             "size_view": args.size_view,
+            "size_view_init": str(args.size_view_init) if args.size_view_init else None,
             "train_seconds": state["history"][-1]["seconds"] if state["history"] else 0.0}
     save_checkpoint(model, out, meta)
     if opt is not None:
@@ -599,6 +608,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--size-view", action="store_true",
                    help="add a second look at the down view magnified so the named noun's typical size is "
                         "always the same in pixels (new, or added to --init; tiny backbone)")
+    p.add_argument("--size-view-init", metavar="FILE",
+                   help="--size-view with its CNN and FiLM from flightapp pretrain-size-view (kept frozen; "
+                        "needs the --init it was pretrained on)")
     p.add_argument("--category", type=float, default=0.0,
                    help="add a head on the view grids naming the category of each cell that shows one "
                         "(softmax; shards with pair_cells), with this loss weight (stage 1; new, or added to --init)")
@@ -660,6 +672,9 @@ def main(argv: list[str]) -> int:
         raise UserError("--size-altitude scales the size lexicon: add --size-lexicon")
     if a.colour_synonyms > 0 and not a.colour_lexicon:
         raise UserError("--colour-synonyms renames colours the model can then only read from --colour-lexicon")
+    if a.size_view_init and not a.init:
+        raise UserError("--size-view-init's FiLM reads a trained text projection: "
+                        "add the --init it was pretrained on")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
         raise UserError("--referents labels the target mask: add --target-mask W (or --grid-mask W)")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,
@@ -672,7 +687,8 @@ def main(argv: list[str]) -> int:
                      grid_mask_queries=a.grid_mask_queries, stop_referents=a.stop_referents,
                      referent_contrast=a.referent_contrast, route_info=a.route_info,
                      router_lr=a.router_lr, near_weight=a.near_weight, category=a.category,
-                     grid_attention=a.grid_attention, ema=a.ema, size_view=a.size_view)
+                     grid_attention=a.grid_attention, ema=a.ema, size_view=a.size_view,
+                     size_view_init=Path(a.size_view_init) if a.size_view_init else None)
     out = train(args)
     if _dist()[0] == 0:
         print(f"checkpoint: {out}")

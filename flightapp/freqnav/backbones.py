@@ -333,7 +333,11 @@ class TinyBackbone(nn.Module):
         return self.norm(out[:, -nq:])
 
     def perception_parameters(self) -> list[nn.Parameter]:
-        return list(self.parameters())
+        if not self.config.size_view_frozen:
+            return list(self.parameters())
+        view = self.vision.size_view
+        frozen = {id(p) for p in (*view.stem.parameters(), *view.film.parameters())}
+        return [p for p in self.parameters() if id(p) not in frozen]
 
 
 # ---------------------------------------------------------------------------------------------

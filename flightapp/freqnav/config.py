@@ -71,6 +71,9 @@ class FreqNavConfig:
     # same-colour objects of another size, which in the native view differ only with the altitude).
     size_view: bool = False
     size_view_px: float = 42.0  # 1.5 grid cells
+    # The size view's CNN and FiLM came from `flightapp pretrain-size-view` and stay as they are
+    # (stage 1 trains only its projection): the policy's own losses taught it nothing (session 29).
+    size_view_frozen: bool = False
     down_focal_px: float = 112.0  # the down camera's focal length at 224 px (90 deg, sim/camera.py)
 
     # Qwen2.5-VL backbone
@@ -169,6 +172,8 @@ class FreqNavConfig:
             raise ValueError("size_altitude scales the size lexicon: it needs size_lexicon")
         if self.size_view and self.backbone != "tiny":
             raise ValueError("size_view is for the tiny backbone (a pretrained VLM knows sizes)")
+        if self.size_view_frozen and not self.size_view:
+            raise ValueError("size_view_frozen needs size_view")
         if not self.size_view_px > 0 or not self.down_focal_px > 0:
             raise ValueError("size_view_px and down_focal_px must be positive")
 
