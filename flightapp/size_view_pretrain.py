@@ -94,18 +94,15 @@ def match_logits(model: FreqNavModel, head: nn.Module, images: torch.Tensor, alt
     """(B,) logits for uint8 (B, 224, 224, 3) down views at these altitudes, through the model's size view."""
     import torch
 
-    from flightapp.freqnav.backbones import IMAGENET_MEAN, IMAGENET_STD, _normalise, _run_film, magnify
+    from flightapp.freqnav.backbones import IMAGENET_MEAN, IMAGENET_STD, _normalise
     from flightapp.policy import STATE_ALTITUDE_SCALE_M
 
     backbone = model.backbone
-    view = backbone.vision.size_view
     state = torch.zeros(len(instructions), model.config.state_dim)
     state[:, 0] = torch.from_numpy(np.asarray(altitude_m, np.float32)) / STATE_ALTITUDE_SCALE_M
     text = backbone.encode_text(instructions, state)
     x = _normalise(images, IMAGENET_MEAN, IMAGENET_STD, torch.float32)
-    # the same pixel scale as the full 224 px magnified view, over its centre only
-    crop = magnify(x, text.zoom * (x.shape[-1] / CROP_PX), size=(CROP_PX, CROP_PX))
-    f = _run_film(view.stem, crop, view.film(text))
+    f = backbone.vision.size_view.features(x, text, CROP_PX)
     lo = (f.shape[-1] - HEAD_CELLS) // 2
     return head(f[:, :, lo:lo + HEAD_CELLS, lo:lo + HEAD_CELLS])[:, 0]
 
@@ -138,6 +135,7 @@ class MatchScore:
 
 
 def score(model: FreqNavModel, head: nn.Module, rows: tuple[Any, ...], batch: int = 200) -> MatchScore:
+    """The match head's accuracy on ``question_rows`` output."""
     import torch
 
     from flightapp.freqnav.size_lexicon import SIZES_M, size_word

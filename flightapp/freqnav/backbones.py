@@ -230,11 +230,18 @@ class SizeView(nn.Module):
 
     def forward(self, down: Tensor, text: TextFeatures | None) -> Tensor:
         """(B, 3, 224, 224) normalised down view -> (B, 8, 8, H) to add to its grid."""
+        x = self.features(down, text)
+        return self.out(magnify(x, 1.0 / text.zoom.to(down.dtype), size=(GRID, GRID)).permute(0, 2, 3, 1))
+
+    def features(self, down: Tensor, text: TextFeatures | None, crop_px: int | None = None) -> Tensor:
+        """(B, H, cells, cells) CNN features of the magnified view; with ``crop_px``, of its central
+        crop_px x crop_px pixels only, at the same scale (what flightapp pretrain-size-view trains on)."""
         if text is None or text.zoom is None:
             raise ValueError("size_view needs the TextFeatures' zoom: encode_text with the state")
-        zoom = text.zoom.to(down.dtype)
-        x = _run_film(self.stem, magnify(down, zoom), self.film(text))
-        return self.out(magnify(x, 1.0 / zoom, size=(GRID, GRID)).permute(0, 2, 3, 1))
+        zoom, size = text.zoom.to(down.dtype), None
+        if crop_px is not None:
+            zoom, size = zoom * (down.shape[-1] / crop_px), (crop_px, crop_px)
+        return _run_film(self.stem, magnify(down, zoom, size=size), self.film(text))
 
 
 def magnify(x: Tensor, zoom: Tensor, size: tuple[int, int] | None = None) -> Tensor:
