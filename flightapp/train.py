@@ -324,6 +324,9 @@ def _dist():  # type: ignore[no-untyped-def]
 
 def train(args: TrainArgs) -> Path:
     """Run both stages (resuming if asked); returns the final checkpoint directory."""
+    if args.size_view_init and args.init is None:  # here, not in main: TrainArgs callers too
+        raise UserError("--size-view-init's FiLM reads a trained text projection: "
+                        "add the --init it was pretrained on")
     import torch
     import torch.distributed as dist
 
@@ -672,9 +675,6 @@ def main(argv: list[str]) -> int:
         raise UserError("--size-altitude scales the size lexicon: add --size-lexicon")
     if a.colour_synonyms > 0 and not a.colour_lexicon:
         raise UserError("--colour-synonyms renames colours the model can then only read from --colour-lexicon")
-    if a.size_view_init and not a.init:
-        raise UserError("--size-view-init's FiLM reads a trained text projection: "
-                        "add the --init it was pretrained on")
     if a.referents > 0 and a.target_mask <= 0 and a.grid_mask <= 0 and not a.init:
         raise UserError("--referents labels the target mask: add --target-mask W (or --grid-mask W)")
     args = TrainArgs([Path(d) for d in a.data], Path(a.out), a.preset, not a.unrouted, a.stage1_steps,

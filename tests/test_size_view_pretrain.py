@@ -14,6 +14,7 @@ from flightapp.freqnav.model import FreqNavModel
 from flightapp.size_view_pretrain import (ObjectViews, load_size_view, match_logits, pretrain, question_rows,
                                           render_object_views, save_size_view)
 from flightapp.errors import UserError
+from flightapp.train import TrainArgs, train
 from sim.scenario import HELD_OUT_CATEGORIES, HELD_OUT_COLOURS, SPLITS, parse_target
 
 
@@ -96,3 +97,5 @@ def test_cli_bad_input_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["train", "--size-view-init", "x.safetensors", "--data", "nowhere"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "must be positive" in err[0] and "add the --init" in err[1]
+    with pytest.raises(UserError, match="add the --init"):  # the API refuses it too, not only the CLI
+        train(TrainArgs(data=Path("nowhere"), out=Path("nowhere"), size_view_init=Path("x.safetensors")))
