@@ -106,7 +106,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
     from mission.search import SearchPlan, parse_compass
     from mission.spec import direction_prior
-    from sim.camera import CameraRig, euler_to_quat
+    from sim.camera import CameraRig, euler_to_quat, random_ground_tint
     from sim.expert import Expert
     from sim.scenario import random_scenario
 
@@ -114,7 +114,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([COLLECT_SEED_BASE[job.split], job.index])
     scenario = random_scenario(COLLECT_SEED_BASE[job.split] + job.index, job.split)
     world = scenario.world()
-    tint = tuple(float(g) for g in rng.uniform(0.8, 1.2) * rng.uniform(0.78, 1.22, 3)) if job.randomize else None
+    tint = random_ground_tint(rng) if job.randomize else None
     rig = CameraRig(world, ground_tint=tint)
     expert = Expert.for_world(world)
     rough = rough_target_for(scenario, COLLECT_SEED_BASE[job.split] + job.index)

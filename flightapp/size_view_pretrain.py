@@ -8,7 +8,9 @@ it (docs/experiments.md, "Session 29"). Down views rendered straight from the ca
 object of thousands of training-split worlds do teach it, to a small head that keeps the layout of
 the view's central cells (~90 % held out). This job renders those views, trains the size view's CNN
 and FiLM on that question and writes them to a safetensors file; ``train --size-view-init FILE`` puts
-them into the policy frozen, so only the branch's zero-initialised projection learns.
+them into the policy frozen, so only the branch's zero-initialised projection learns. Each view is
+also asked with another colour, and with ``--randomize`` the ground is recoloured: without it, the
+answer did not carry to held-out ground styles (docs/experiments.md, "Session 31").
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ HEAD_CELLS = 6  # the head reads the central 6 x 6 cells: 84 px, twice the named
 ALTITUDE_RANGE_M = (10.0, 25.0)  # where the mission decides whether to land
 OFFSET_M = 2.0  # the view's centre is within this of the object's centre
 SIZE_VIEW_PREFIXES = ("stem.", "film.")  # the SizeView modules this job trains (not its projection)
+NEAR_SIZE = 4  # hard negatives are drawn from this many categories nearest in length
 
 
 @dataclass(frozen=True)
@@ -53,18 +56,18 @@ class ObjectViews:
 
 
 def render_object_views(split: str, seed_base: int, worlds: int, rng: np.random.Generator,
-                        progress: bool = False) -> ObjectViews:
+                        progress: bool = False, randomize: bool = False) -> ObjectViews:
     """Views above every object of ``worlds`` random scenarios of ``split`` (scenario seeds from
-    ``seed_base``)."""
+    ``seed_base``); ``randomize``: each world's ground recoloured (sim/camera.py random_ground_tint)."""
     from tqdm import tqdm
 
-    from sim.camera import CameraRig
+    from sim.camera import CameraRig, random_ground_tint
     from sim.scenario import random_scenario
 
     images, alts, cats, cols = [], [], [], []
     for i in tqdm(range(worlds), desc="render", unit="world", file=sys.stderr, disable=not progress):
         world = random_scenario(seed_base + i, split).world()
-        rig = CameraRig(world)
+        rig = CameraRig(world, ground_tint=random_ground_tint(rng) if randomize else None)
         for obj in world.objects:
             alt = rng.uniform(*ALTITUDE_RANGE_M)
             yaw = rng.uniform(-math.pi, math.pi)
@@ -107,31 +110,48 @@ def match_logits(model: FreqNavModel, head: nn.Module, images: torch.Tensor, alt
     return head(f[:, :, lo:lo + HEAD_CELLS, lo:lo + HEAD_CELLS])[:, 0]
 
 
-def question_rows(views: ObjectViews, idx: np.ndarray, categories: tuple[str, ...],
+def question_rows(views: ObjectViews, idx: np.ndarray, categories: tuple[str, ...], colours: tuple[str, ...],
                   rng: np.random.Generator) -> tuple[torch.Tensor, np.ndarray, list[str], torch.Tensor]:
-    """Each view twice: named by its own category (label 1) and by another of ``categories`` (label 0),
-    both in the object's colour, so only the category word tells them apart."""
+    """Each view three times: named by its own colour and category (label 1); by another of
+    ``categories`` in its colour (label 0), so only the category word tells them apart; and by its
+    category in another of ``colours`` (label 0), so only the colour word does."""
     import torch
 
     from sim.scenario import make_instruction
 
     own = [str(c) for c in views.category[idx]]
-    other = [str(rng.choice([c for c in categories if c != o])) for o in own]
-    colours = [str(c) for c in views.colour[idx]]
-    instructions = [make_instruction(col, c, rng) for col, c in zip(colours + colours, own + other)]
+    colour = [str(c) for c in views.colour[idx]]
+    other = [_other_category(o, categories, rng) for o in own]
+    recoloured = [str(rng.choice([c for c in colours if c != o])) for o in colour]
+    instructions = [make_instruction(col, c, rng)
+                    for col, c in zip(colour + colour + recoloured, own + other + own)]
     images = torch.from_numpy(views.images[idx])
-    return (torch.cat([images, images]), np.concatenate([views.altitude_m[idx]] * 2), instructions,
-            torch.cat([torch.ones(len(idx)), torch.zeros(len(idx))]))
+    n = len(idx)
+    return (torch.cat([images] * 3), np.concatenate([views.altitude_m[idx]] * 3), instructions,
+            torch.cat([torch.ones(n), torch.zeros(2 * n)]))
+
+
+def _other_category(own: str, categories: tuple[str, ...], rng: np.random.Generator) -> str:
+    """Another category: half the time one of the NEAR_SIZE nearest to ``own`` in typical length (the
+    hard ones: a van for a car), else any (with ~80 broad categories, most are easy)."""
+    from flightapp.freqnav.size_lexicon import SIZES_M, size_word
+
+    others = [c for c in categories if c != own]
+    if rng.random() < 0.5:
+        log_len = {c: math.log(SIZES_M[size_word(c) or "?"][0]) for c in (own, *others)}
+        others = sorted(others, key=lambda c: abs(log_len[c] - log_len[own]))[:NEAR_SIZE]
+    return str(rng.choice(others))
 
 
 @dataclass(frozen=True)
 class MatchScore:
     """Held-out accuracy of the match head (percent)."""
 
-    accuracy: float
-    own_accepted: float  # views named by their own category, called a match
+    accuracy: float  # balanced: the mean of the match and mismatch rates (one match to two mismatches)
+    own_accepted: float  # views named by their own colour and category, called a match
     near_size_rejected: float  # views named by a category within 25 % of their own typical length, rejected
     near_size_n: int
+    other_colour_rejected: float  # views named by their category in another colour, rejected
 
 
 def score(model: FreqNavModel, head: nn.Module, rows: tuple[Any, ...], batch: int = 200) -> MatchScore:
@@ -145,17 +165,18 @@ def score(model: FreqNavModel, head: nn.Module, rows: tuple[Any, ...], batch: in
         p = torch.cat([match_logits(model, head, images[k:k + batch], alts[k:k + batch],
                                     instructions[k:k + batch]) for k in range(0, len(labels), batch)])
     ok = ((p > 0).float() == labels).numpy()
-    n = len(labels) // 2
+    n = len(labels) // 3
     # every world category is sized (tests/test_size_lexicon.py)
-    lengths = np.array([SIZES_M[size_word(s) or "?"][0] for s in instructions])
+    lengths = np.array([SIZES_M[size_word(s) or "?"][0] for s in instructions[:2 * n]])
     near = np.abs(lengths[n:] / lengths[:n] - 1) <= 0.25
-    return MatchScore(100 * float(ok.mean()), 100 * float(ok[:n].mean()),
-                      100 * float(ok[n:][near].mean()) if near.any() else float("nan"), int(near.sum()))
+    return MatchScore(50 * float(ok[:n].mean() + ok[n:].mean()), 100 * float(ok[:n].mean()),
+                      100 * float(ok[n:2 * n][near].mean()) if near.any() else float("nan"), int(near.sum()),
+                      100 * float(ok[2 * n:].mean()))
 
 
 def pretrain(model: FreqNavModel, train_views: ObjectViews, test_views: ObjectViews,
-             categories: tuple[str, ...], steps: int, batch: int, lr: float, seed: int,
-             progress: bool = False) -> tuple[nn.Module, MatchScore]:
+             categories: tuple[str, ...], colours: tuple[str, ...], steps: int, batch: int, lr: float,
+             seed: int, progress: bool = False) -> tuple[nn.Module, MatchScore]:
     """Train the model's size view (stem and FiLM) and a match head; returns the head and its
     held-out score."""
     import torch
@@ -170,9 +191,10 @@ def pretrain(model: FreqNavModel, train_views: ObjectViews, test_views: ObjectVi
     for p in params:
         p.requires_grad_(True)
     opt = torch.optim.AdamW(params, lr, weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max(steps, 2), pct_start=0.1)
+    # under 20 steps the 10 % warm-up would be no step at all (OneCycleLR divides by its length)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max(steps, 20), pct_start=0.1)
     rng = np.random.default_rng(seed)
-    test_rows = question_rows(test_views, np.arange(len(test_views.category)), categories,
+    test_rows = question_rows(test_views, np.arange(len(test_views.category)), categories, colours,
                               np.random.default_rng(seed + 1))
     from tqdm import tqdm
 
@@ -180,9 +202,10 @@ def pretrain(model: FreqNavModel, train_views: ObjectViews, test_views: ObjectVi
     bar = tqdm(range(steps), desc="pretrain", unit="step", file=sys.stderr, disable=not progress)
     for step in bar:
         images, alts, instructions, labels = question_rows(
-            train_views, rng.choice(len(train_views.category), batch), categories, rng)
+            train_views, rng.choice(len(train_views.category), batch), categories, colours, rng)
         logits = match_logits(model, head, images, alts, instructions)
-        loss = F.binary_cross_entropy_with_logits(logits, labels)
+        # one match to two mismatches per view: weighted even, so a match is not refused by default
+        loss = F.binary_cross_entropy_with_logits(logits, labels, pos_weight=torch.tensor(2.0))
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -240,8 +263,11 @@ def main(argv: list[str]) -> int:
     p.add_argument("--worlds", type=int, default=3000,
                    help="worlds to render for training (about 9 objects each)")
     p.add_argument("--test-worlds", type=int, default=300, help="held-out worlds for the printed accuracy")
+    p.add_argument("--randomize", action="store_true",
+                   help="recolour each training world's ground, as collect --randomize does (the held-out "
+                        "worlds keep their styles' own)")
     p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=32, help="views per step (each asked twice)")
+    p.add_argument("--batch-size", type=int, default=32, help="views per step (each asked three times)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
@@ -262,16 +288,20 @@ def main(argv: list[str]) -> int:
         raise UserError(str(e)) from None
     t0 = time.perf_counter()
     rng = np.random.default_rng(a.seed)
-    train_views = render_object_views(a.split, TRAIN_SEED_BASE, a.worlds, rng, progress=True)
+    train_views = render_object_views(a.split, TRAIN_SEED_BASE, a.worlds, rng, progress=True,
+                                      randomize=a.randomize)
     test_views = render_object_views(a.split, TEST_SEED_BASE, a.test_worlds, rng, progress=True)
     print(f"rendered {len(train_views.category)} training and {len(test_views.category)} held-out views "
           f"in {time.perf_counter() - t0:.0f} s")
-    _, s = pretrain(model, train_views, test_views, tuple(SPLITS[a.split]["categories"]), a.steps,
-                    a.batch_size, a.lr, a.seed, progress=True)
+    split = SPLITS[a.split]
+    _, s = pretrain(model, train_views, test_views, tuple(split["categories"]), tuple(split["colours"]),
+                    a.steps, a.batch_size, a.lr, a.seed, progress=True)
     save_size_view(model, Path(a.out), {"init_sha256": init_sha, "split": a.split, "steps": str(a.steps),
+                                        "randomize": str(a.randomize),
                                         "held_out_accuracy": f"{s.accuracy:.1f}"})
     print(f"held out: accuracy {s.accuracy:.1f} %, own category accepted {s.own_accepted:.1f} %, "
-          f"a category within 25 % of its length rejected {s.near_size_rejected:.1f} % (n={s.near_size_n}); "
+          f"a category within 25 % of its length rejected {s.near_size_rejected:.1f} % (n={s.near_size_n}), "
+          f"another colour rejected {s.other_colour_rejected:.1f} %; "
           f"{time.perf_counter() - t0:.0f} s in all")
     print(f"size view: {a.out}")
     return 0

@@ -268,6 +268,13 @@ def _box_arrays(boxes: list[WorldObject | Box]) -> _BoxArrays:
     return _BoxArrays(corners, centre, radius, yaw_cs, half, height, np.round(face_rgb))
 
 
+def random_ground_tint(rng: np.random.Generator) -> tuple[float, float, float]:
+    """Per-channel ground gains for CameraRig(ground_tint=...): an overall brightness times a colour
+    cast (other soil, light and season colours), as training data is randomised."""
+    r, g, b = (float(x) for x in rng.uniform(0.8, 1.2) * rng.uniform(0.78, 1.22, 3))
+    return r, g, b
+
+
 class CameraRig:
     """Front and down cameras rendering one world; per-world precomputation is done once here.
 

@@ -11,6 +11,7 @@ import torch
 from flightapp.cli import main as cli_main
 from flightapp.freqnav.config import tiny
 from flightapp.freqnav.model import FreqNavModel
+from flightapp.freqnav.size_lexicon import size_word
 from flightapp.size_view_pretrain import (ObjectViews, load_size_view, match_logits, pretrain, question_rows,
                                           render_object_views, save_size_view)
 from flightapp.errors import UserError
@@ -38,29 +39,63 @@ def test_views_look_down_at_every_object_of_training_worlds_only(views: ObjectVi
     assert (np.abs(mid - corner).sum(1) > 30).mean() > 0.7
 
 
-def test_each_view_is_asked_twice_same_colour_own_category_then_another(views: ObjectViews) -> None:
+def test_randomize_recolours_the_ground_not_the_objects(views: ObjectViews,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import sim.camera
+
+    # a fixed dark tint (and no draws from the generator, so the poses are the fixture's)
+    monkeypatch.setattr(sim.camera, "random_ground_tint", lambda rng: (0.6, 0.6, 0.6))
+    tinted = render_object_views("seen", 200_000, 4, np.random.default_rng(0), randomize=True)
+    assert np.array_equal(tinted.altitude_m, views.altitude_m)
+    ratio = tinted.images[:, :24, :24].mean() / views.images[:, :24, :24].mean()  # corners: ground
+    assert 0.5 < ratio < 0.7
+    # every view has its object, untouched: a patch of pixels that the tint did not change
+    same = (np.abs(tinted.images.astype(int) - views.images).max(axis=3) <= 1).sum(axis=(1, 2))
+    assert (same >= 50).all()
+
+
+def test_each_view_is_asked_three_times_own_then_another_category_then_another_colour(
+        views: ObjectViews) -> None:
     idx = np.arange(6)
-    images, alts, texts, labels = question_rows(views, idx, SPLITS["seen"]["categories"],
+    seen = SPLITS["seen"]
+    images, alts, texts, labels = question_rows(views, idx, seen["categories"], seen["colours"],
                                                 np.random.default_rng(1))
-    assert images.shape[0] == 12 and torch.equal(images[:6], images[6:])
-    assert labels.tolist() == [1] * 6 + [0] * 6
-    assert np.array_equal(alts[:6], alts[6:])
+    assert images.shape[0] == 18
+    assert torch.equal(images[:6], images[6:12]) and torch.equal(images[:6], images[12:])
+    assert labels.tolist() == [1] * 6 + [0] * 12
+    assert np.array_equal(alts[:6], alts[6:12]) and np.array_equal(alts[:6], alts[12:])
     for i in idx:
-        own, other = parse_target(texts[i]), parse_target(texts[6 + i])
+        own, other, recoloured = (parse_target(texts[k]) for k in (i, 6 + i, 12 + i))
         assert own == (views.colour[i], views.category[i])
         assert other[0] == views.colour[i] and other[1] != views.category[i]
+        assert recoloured[1] == views.category[i] and recoloured[0] != views.colour[i]
+        assert recoloured[0] in seen["colours"]
+
+
+def test_half_the_other_categories_are_the_nearest_in_length() -> None:
+    broad = SPLITS["broad"]["categories"]
+    car = ObjectViews(np.zeros((1, 224, 224, 3), np.uint8), np.array([15.0], np.float32), np.array(["car"]),
+                      np.array(["red"]))
+    picks = [question_rows(car, np.array([0]), broad, ("red", "blue"), np.random.default_rng(k))[2][1]
+             for k in range(200)]
+    near = {"coupe", "convertible", "roller", "humvee"}  # 4.5-4.6 m long in the size lexicon, as a car
+    named = [size_word(t) for t in picks]
+    share = sum(c in near for c in named) / len(named)
+    # half from the NEAR_SIZE nearest, plus the few of them that a uniform draw over 86 gives
+    assert 0.35 < share < 0.7 and "car" not in named and len(set(named)) > 30
 
 
 def test_pretraining_moves_only_the_size_view_and_the_head_learns(views: ObjectViews) -> None:
     torch.manual_seed(0)
     model = FreqNavModel(tiny(film=True, size_view=True))
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    head, score = pretrain(model, views, views, SPLITS["seen"]["categories"], steps=40, batch=8, lr=3e-3,
-                           seed=0)
+    head, score = pretrain(model, views, views, SPLITS["seen"]["categories"], SPLITS["seen"]["colours"],
+                           steps=120, batch=16, lr=1e-3, seed=0)
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
     trained = ("backbone.vision.size_view.stem.", "backbone.vision.size_view.film.")
     assert changed and all(k.startswith(trained) for k in changed)
-    assert score.accuracy > 60.0  # on the views it trained on: it can learn the question at all
+    # on the views it trained on (balanced over one match and two mismatches): it can learn the question
+    assert score.accuracy > 75.0 and score.own_accepted > 75.0 and score.other_colour_rejected > 75.0
     logits = match_logits(model, head, torch.from_numpy(views.images[:2]), views.altitude_m[:2],
                           ["land on the red truck", "land on the red truck"])
     assert logits.shape == (2,) and torch.isfinite(logits).all()

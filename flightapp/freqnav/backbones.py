@@ -89,7 +89,9 @@ def _minilm() -> tuple[object, nn.Module]:
     return tok, model
 
 
-@functools.lru_cache(maxsize=4096)
+# flightapp pretrain-size-view names every broad colour x category x template (~11,500 sentences; a
+# miss costs a MiniLM forward, ~10 ms): a smaller cache made its steps six times slower
+@functools.lru_cache(maxsize=16384)
 def minilm_encode(text: str, max_tokens: int) -> tuple[Tensor, Tensor]:
     """(tokens (L<=max_tokens, 384), pooled (384,)) for one instruction; cached since instructions repeat.
 
