@@ -15,6 +15,7 @@ answer did not carry to held-out ground styles (docs/experiments.md, "Session 31
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -134,13 +135,20 @@ def question_rows(views: ObjectViews, idx: np.ndarray, categories: tuple[str, ..
 def _other_category(own: str, categories: tuple[str, ...], rng: np.random.Generator) -> str:
     """Another category: half the time one of the NEAR_SIZE nearest to ``own`` in typical length (the
     hard ones: a van for a car), else any (with ~80 broad categories, most are easy)."""
+    if rng.random() < 0.5:
+        return str(rng.choice(_nearest_in_length(own, categories)))
+    return str(rng.choice([c for c in categories if c != own]))
+
+
+@functools.lru_cache(maxsize=256)
+def _nearest_in_length(own: str, categories: tuple[str, ...]) -> list[str]:
+    """The NEAR_SIZE categories other than ``own`` nearest to it in log typical length (once per category:
+    every training row asks)."""
     from flightapp.freqnav.size_lexicon import SIZES_M, size_word
 
+    log_len = {c: math.log(SIZES_M[size_word(c) or "?"][0]) for c in (own, *categories)}
     others = [c for c in categories if c != own]
-    if rng.random() < 0.5:
-        log_len = {c: math.log(SIZES_M[size_word(c) or "?"][0]) for c in (own, *others)}
-        others = sorted(others, key=lambda c: abs(log_len[c] - log_len[own]))[:NEAR_SIZE]
-    return str(rng.choice(others))
+    return sorted(others, key=lambda c: abs(log_len[c] - log_len[own]))[:NEAR_SIZE]
 
 
 @dataclass(frozen=True)
