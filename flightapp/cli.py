@@ -65,6 +65,12 @@ def _cmd_pretrain_size_view(argv: list[str]) -> int:
     return main(argv)
 
 
+def _cmd_train_verifier(argv: list[str]) -> int:
+    from flightapp.verifier_train import main
+
+    return main(argv)
+
+
 def _cmd_probe(argv: list[str]) -> int:
     from flightapp.grounding_probe import main
 
@@ -107,6 +113,8 @@ COMMANDS: dict[str, tuple[Callable[[list[str]], int], str]] = {
     "train": (_cmd_train, "train FreqNav (stage 1 perception, stage 2 DiT + stop), resumable, torchrun-able"),
     "pretrain-size-view": (_cmd_pretrain_size_view, "pretrain the size view (train --size-view-init) on "
                            "rendered object views"),
+    "train-verifier": (_cmd_train_verifier, "train the learned landing verifier (--landing-check learned) on "
+                       "rendered down views"),
     "eval": (_cmd_eval, "closed-loop evaluation table (NE, SR, OSR, SPL) over a split"),
     "compare": (_cmd_compare, "two eval reports episode by episode: who lands where, and a sign test"),
     "probe": (_cmd_probe, "open-loop check: does FreqNav ground the described object or only its category"),

@@ -16,12 +16,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from pathlib import Path
 from typing import Protocol
+
+import numpy as np
 
 from flightapp.baseline_policy import ColourBaselinePolicy, accepted_goal
 from flightapp.policy import Observation
 
-LANDING_CHECKS = ("colour", "none")
+LANDING_CHECKS = ("colour", "learned", "none")
+DEFAULT_VERIFIER = str(Path(__file__).parent / "checkpoints" / "verifier")
 CONFIRM_RADIUS_M = 8.0  # a stop this far from the confirmed object is refused (success is within 20 m)
 
 
@@ -62,6 +66,55 @@ class ColourLandingCheck:
         return is_confirmed_at(self._confirmed, north_m, east_m)
 
 
+class LearnedLandingCheck:
+    """The learned verifier (flightapp/verifier.py) on every down view from a nearly level vehicle: a stop
+    lands where the views taken within VIEW_RADIUS_M of it, on average, show an object of the named
+    colour and category. A word the verifier never learnt is not judged; if it knows neither, it
+    still refuses a stop over bare ground."""
+
+    name = "learned"
+    VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
+    ALTITUDE_RANGE_M = (6.0, 30.0)  # as it was taught (flightapp/verifier_train.py)
+    MAX_SPEED_M_S = 6.0  # the airframe leans ~1 deg per m/s (taught up to 4 deg; a few more move the view ~1 m)
+
+    def __init__(self, path: str | None = None) -> None:
+        from flightapp.verifier import DEFAULT_THRESHOLD, load_verifier
+
+        self._model = load_verifier(path or DEFAULT_VERIFIER)
+        self._threshold = DEFAULT_THRESHOLD
+        self._words: tuple[str, str] = ("", "")
+        self._records: list[tuple[float, float, float, float | None, float | None]] = []
+
+    def reset(self, instruction: str) -> None:
+        from sim.scenario import parse_target
+
+        colour, category = parse_target(instruction)
+        self._words = (colour or "", category or "")
+        self._records = []
+
+    def observe(self, obs: Observation) -> None:
+        from flightapp.verifier import verdicts
+
+        lo, hi = self.ALTITUDE_RANGE_M
+        speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
+        if not (lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
+            return
+        v = verdicts(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
+        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), v.something,
+                              v.category, v.colour))
+
+    def confirms(self, north_m: float, east_m: float) -> bool:
+        from flightapp.verifier import Verdict
+
+        near = [r for r in self._records if math.hypot(r[0] - north_m, r[1] - east_m) <= self.VIEW_RADIUS_M]
+        if not near:
+            return False
+        mean = Verdict(float(np.mean([r[2] for r in near])),
+                       None if near[0][3] is None else float(np.mean([r[3] for r in near])),
+                       None if near[0][4] is None else float(np.mean([r[4] for r in near])))
+        return mean.matches(self._threshold)
+
+
 def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float) -> bool:
     """Whether a confirmed object (north, east; None: none yet) lies within CONFIRM_RADIUS_M of this point."""
     if confirmed is None:
@@ -73,6 +126,8 @@ def make_landing_check(name: str) -> LandingCheck | None:
     """A landing check by name ("none": the policy's stop lands as it is)."""
     if name == "colour":
         return ColourLandingCheck()
+    if name == "learned":
+        return LearnedLandingCheck()
     if name == "none":
         return None
     raise ValueError(f"unknown landing check {name!r} (choose from {', '.join(LANDING_CHECKS)})")

@@ -1,0 +1,262 @@
+"""`flightapp train-verifier`: train the landing verifier (flightapp/verifier.py) on rendered down views.
+
+The collected shards hold only a few hundred distinct objects under the vehicle (docs/experiments.md,
+session 29), too few to learn a footprint from; the camera stub renders tens of thousands in minutes.
+Each world of a training split gives one view above each of its objects (the nadir within
+OBJECT_OFFSET_M of the object's centre) and EMPTY_PER_WORLD views of ground near them with no
+object centre within EMPTY_CLEAR_M (buildings and trees may be there: they are "none" too). Views at
+OBJECT_OFFSET_M..EMPTY_CLEAR_M are not shown: there "under the vehicle" is a matter of definition.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightapp.arguments import ArgumentParser
+from flightapp.errors import UserError
+
+# Scenario seeds apart from collection's, evaluation's and pretrain-size-view's (200_000, 300_000).
+TRAIN_SEED_BASE = 400_000
+TEST_SEED_BASE = 500_000
+ALTITUDE_RANGE_M = (6.0, 30.0)
+OBJECT_OFFSET_M = 7.0  # FreqNav's right stops lie a median 5.6 m from the target's centre (seen 48..143)
+EMPTY_CLEAR_M = 12.0
+EMPTY_PER_WORLD = 4
+TILT_DEG = 4.0  # roll and pitch of a vehicle that is nearly hovering
+
+
+@dataclass(frozen=True)
+class VerifierViews:
+    """Metric views (flightapp/verifier.py metric_view, uint8) and what is under each."""
+
+    views: np.ndarray  # (N, VIEW_PX, VIEW_PX, 3) uint8
+    altitude_m: np.ndarray  # (N,) float32
+    category: np.ndarray  # (N,) int64, index into VerifierConfig.categories
+    colour: np.ndarray  # (N,) int64, index into VerifierConfig.colours; -1 for "none"
+    raw_category: np.ndarray  # (N,) str: the world's own words, for the score ("" for none)
+    raw_colour: np.ndarray
+
+
+def _quaternion(yaw: float, roll: float, pitch: float) -> np.ndarray:
+    """NED body attitude quaternion (w, x, y, z) from Z-Y-X Euler angles."""
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    return np.array([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                     cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy])
+
+
+def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.random.Generator,
+                 randomize: bool, progress: bool = False) -> VerifierViews:
+    """Views over ``worlds`` scenarios, taken in turn from each of ``splits``."""
+    import torch
+    from tqdm import tqdm
+
+    from flightapp.verifier import NONE, OTHER, VerifierConfig, metric_view
+    from sim.camera import CameraRig, random_ground_tint
+    from sim.scenario import random_scenario
+
+    cfg = VerifierConfig()
+    chunks: list[np.ndarray] = []
+    images, alts, cats, cols, raw_cats, raw_cols = [], [], [], [], [], []
+
+    def shoot(rig: CameraRig, north: float, east: float) -> None:
+        alt = rng.uniform(*ALTITUDE_RANGE_M)
+        tilt = np.radians(rng.uniform(-TILT_DEG, TILT_DEG, 2))
+        q = _quaternion(rng.uniform(-math.pi, math.pi), float(tilt[0]), float(tilt[1]))
+        images.append(rig.render_view("down", np.array([north, east, -alt]), q)[0])
+        alts.append(alt)
+
+    for i in tqdm(range(worlds), desc="render", unit="world", file=sys.stderr, disable=not progress):
+        world = random_scenario(seed_base + i, splits[i % len(splits)]).world()
+        rig = CameraRig(world, ground_tint=random_ground_tint(rng) if randomize else None)
+        centres = np.array([(o.north, o.east) for o in world.objects])
+        for obj in world.objects:
+            r, a = OBJECT_OFFSET_M * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
+            shoot(rig, obj.north + r * math.cos(a), obj.east + r * math.sin(a))
+            cats.append(cfg.categories.index(obj.category) if obj.category in cfg.categories[:-2]
+                        else cfg.categories.index(OTHER))
+            cols.append(cfg.colours.index(obj.colour) if obj.colour in cfg.colours[:-1]
+                        else cfg.colours.index(OTHER))
+            raw_cats.append(obj.category)
+            raw_cols.append(obj.colour)
+        shot = 0
+        for _ in range(20 * EMPTY_PER_WORLD):
+            if shot == EMPTY_PER_WORLD:
+                break
+            base = centres[rng.integers(len(centres))]
+            r, a = rng.uniform(EMPTY_CLEAR_M, 30.0), rng.uniform(-math.pi, math.pi)
+            n, e = base[0] + r * math.cos(a), base[1] + r * math.sin(a)
+            if np.hypot(centres[:, 0] - n, centres[:, 1] - e).min() < EMPTY_CLEAR_M:
+                continue
+            shoot(rig, n, e)
+            cats.append(cfg.categories.index(NONE))
+            cols.append(-1)
+            raw_cats.append("")
+            raw_cols.append("")
+            shot += 1
+        if images and (len(images) >= 512 or i == worlds - 1):
+            # resample as they come: 224 px views of 40k objects would not fit in memory
+            x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float()
+            m = metric_view(x, torch.tensor(alts[-len(images):], dtype=torch.float32))
+            done = m.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+            chunks.append(done)
+            images.clear()
+    if not chunks:
+        raise UserError("no views rendered: ask for at least one world")
+    views = np.concatenate(chunks)
+    return VerifierViews(views, np.array(alts, np.float32), np.array(cats), np.array(cols),
+                         np.array(raw_cats), np.array(raw_cols))
+
+
+@dataclass(frozen=True)
+class VerifierScore:
+    """Held-out figures (percent): the landing decisions the check would take (flightapp/landing_check.py)."""
+
+    category_accuracy: float  # all views, "none" and "other" included
+    colour_accuracy: float  # object views
+    own_accepted: float  # seen-vocabulary objects, named by their own colour and category
+    other_category_rejected: float  # named by another seen category in their colour
+    other_colour_rejected: float  # named by their category in another seen colour
+    empty_rejected: float  # "none" views, any named words
+    confusions: dict[str, float]  # "named <- shown": acceptance of each pair of seen categories
+
+
+def predict(model, views: VerifierViews, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Category and colour probabilities of every view."""
+    import torch
+
+    cats, cols = [], []
+    with torch.inference_mode():
+        for k in range(0, len(views.views), batch):
+            x = torch.from_numpy(views.views[k:k + batch]).permute(0, 3, 1, 2).float()
+            c, k2 = model.forward_metric(x, torch.from_numpy(views.altitude_m[k:k + batch]))
+            cats.append(c.softmax(-1).numpy())
+            cols.append(k2.softmax(-1).numpy())
+    return np.concatenate(cats), np.concatenate(cols)
+
+
+def score(model, views: VerifierViews, threshold: float) -> VerifierScore:  # type: ignore[no-untyped-def]
+    """How the verifier's answers would decide landings on ``views`` (accept: flightapp/verifier.py Verdict)."""
+    from flightapp.verifier import NONE, SEEN_CATEGORIES, SEEN_COLOURS
+
+    p_cat, p_col = predict(model, views)
+    cfg = model.config
+    something = 1.0 - p_cat[:, cfg.categories.index(NONE)]
+    obj = views.colour >= 0
+    seen = obj & np.isin(views.raw_category, SEEN_CATEGORIES) & np.isin(views.raw_colour, SEEN_COLOURS)
+    cat_ok = p_cat[seen] >= threshold  # (n, categories): would accept this category word
+    col_ok = p_col[seen] >= threshold
+    own_c, own_k = views.category[seen], views.colour[seen]
+    rows = np.arange(len(own_c))
+    present = something[seen] > 0.5
+    own = present & cat_ok[rows, own_c] & col_ok[rows, own_k]
+    n_cat, n_col = len(SEEN_CATEGORIES), len(SEEN_COLOURS)
+    other_cat = [(~(present[i] & cat_ok[i, j] & col_ok[i, own_k[i]])) for i in rows for j in range(n_cat)
+                 if j != own_c[i]]
+    other_col = [(~(present[i] & cat_ok[i, own_c[i]] & col_ok[i, j])) for i in rows for j in range(n_col)
+                 if j != own_k[i]]
+    conf = {}
+    for a in range(n_cat):
+        for b in range(n_cat):
+            sel = own_c == b
+            if a != b and sel.any():
+                conf[f"{SEEN_CATEGORIES[a]} <- {SEEN_CATEGORIES[b]}"] = 100 * float(cat_ok[sel, a].mean())
+    return VerifierScore(
+        100 * float((p_cat.argmax(1) == views.category).mean()),
+        100 * float((p_col[obj].argmax(1) == views.colour[obj]).mean()) if obj.any() else float("nan"),
+        100 * float(own.mean()) if len(own) else float("nan"),
+        100 * float(np.mean(other_cat)) if other_cat else float("nan"),
+        100 * float(np.mean(other_col)) if other_col else float("nan"),
+        100 * float((something[~obj] <= 0.5).mean()) if (~obj).any() else float("nan"),
+        conf)
+
+
+def train_verifier(train: VerifierViews, test: VerifierViews, steps: int, batch: int, lr: float, seed: int,
+                   progress: bool = False):  # type: ignore[no-untyped-def]
+    """A Verifier fitted to ``train``; prints the held-out category accuracy every 500 steps."""
+    import torch
+    import torch.nn.functional as F
+    from tqdm import tqdm
+
+    from flightapp.verifier import Verifier, VerifierConfig
+
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = Verifier(VerifierConfig())
+    opt = torch.optim.AdamW(model.parameters(), lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max(steps, 20), pct_start=0.1)
+    bar = tqdm(range(steps), desc="train", unit="step", file=sys.stderr, disable=not progress)
+    model.train()
+    for step in bar:
+        idx = rng.choice(len(train.views), batch)
+        x = torch.from_numpy(train.views[idx]).permute(0, 3, 1, 2).float()
+        # any heading is as likely: quarter turns and mirror images are free extra views (the coordinate
+        # channels are added after, so they stay put)
+        x = torch.rot90(x, int(rng.integers(4)), dims=(2, 3))
+        if rng.random() < 0.5:
+            x = x.flip(3)
+        cat_logits, col_logits = model.forward_metric(x, torch.from_numpy(train.altitude_m[idx]))
+        col = torch.from_numpy(train.colour[idx])
+        loss = F.cross_entropy(cat_logits, torch.from_numpy(train.category[idx]))
+        loss = loss + F.cross_entropy(col_logits, col.clamp(min=0), reduction="none")[col >= 0].mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if (step + 1) % 500 == 0:
+            model.eval()
+            p_cat, _ = predict(model, test)
+            model.train()
+            bar.write(f"step {step + 1}: loss {float(loss.detach()):.3f}, held-out category accuracy "
+                      f"{100 * float((p_cat.argmax(1) == test.category).mean()):.1f} %", file=sys.stderr)
+    model.eval()
+    return model
+
+
+def main(argv: list[str]) -> int:
+    from flightapp.verifier import DEFAULT_THRESHOLD, save_verifier
+
+    p = ArgumentParser(prog="flightapp train-verifier", description=__doc__)
+    p.add_argument("--out", default="runs/verifier", help="checkpoint directory")
+    p.add_argument("--worlds", type=int, default=3000, help="training worlds (about 13 views each)")
+    p.add_argument("--test-worlds", type=int, default=300)
+    p.add_argument("--splits", nargs="+", default=["seen", "broad"], choices=("seen", "wide", "broad"),
+                   help="training splits, taken in turn (broad's other categories teach 'other')")
+    p.add_argument("--randomize", action="store_true", help="recolour each training world's ground")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    a = p.parse_args(argv)
+    if min(a.worlds, a.test_worlds, a.steps, a.batch_size) < 1 or not (math.isfinite(a.lr) and a.lr > 0):
+        raise UserError("--worlds, --test-worlds, --steps, --batch-size and --lr must be positive")
+    import torch
+
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(a.seed)
+    splits = tuple(a.splits)
+    train = render_views(splits, TRAIN_SEED_BASE, a.worlds, rng, a.randomize, progress=True)
+    test = render_views(splits, TEST_SEED_BASE, a.test_worlds, rng, False, progress=True)
+    print(f"rendered {len(train.views)} training and {len(test.views)} held-out views "
+          f"in {time.perf_counter() - t0:.0f} s")
+    model = train_verifier(train, test, a.steps, a.batch_size, a.lr, a.seed, progress=True)
+    s = score(model, test, DEFAULT_THRESHOLD)
+    save_verifier(model, Path(a.out), {"splits": " ".join(splits), "worlds": str(a.worlds),
+                                       "steps": str(a.steps), "randomize": str(a.randomize)})
+    print(f"held out: category {s.category_accuracy:.1f} %, colour {s.colour_accuracy:.1f} %; "
+          f"own accepted {s.own_accepted:.1f} %, another category rejected {s.other_category_rejected:.1f} %, "
+          f"another colour rejected {s.other_colour_rejected:.1f} %, empty ground rejected "
+          f"{s.empty_rejected:.1f} %; {time.perf_counter() - t0:.0f} s in all")
+    print("accepted, named <- shown: " + ", ".join(f"{k} {v:.0f} %" for k, v in s.confusions.items()))
+    print(f"verifier: {a.out}")
+    return 0
