@@ -69,8 +69,8 @@ def _load(paths: list[str]) -> list[dict[str, Any]]:
     return reports
 
 
-def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, str, dict[int, bool]]:
-    """(split, 'prior P, landing check C', policy, index -> success) of one side, its files joined."""
+def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, str, str, dict[int, bool]]:
+    """(split, prior, landing check, policy, index -> success) of one side, its files joined."""
     reports = _load(paths)
     keys = {(r["split"], r.get("prior", "benchmark"), r.get("landing_check", "none")) for r in reports}
     if len(keys) > 1:
@@ -90,7 +90,7 @@ def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, s
         except (KeyError, TypeError, ValueError) as e:
             raise UserError(f"{path}: an episode entry cannot be read (missing or bad {e})") from None
     split, prior, check = keys.pop()
-    return split, f"prior {prior}, landing check {check}", policy, flags
+    return split, prior, check, policy, flags
 
 
 def main(argv: list[str]) -> int:
@@ -102,15 +102,20 @@ def main(argv: list[str]) -> int:
     p.add_argument("--name-a", default="A", help="label for the first side (default A)")
     p.add_argument("--name-b", default="B", help="label for the second side (default B)")
     args = p.parse_args(argv)
-    split_a, how_a, pol_a, a = _side(args.a, args.policy_a, "a")
-    split_b, how_b, pol_b, b = _side(args.b, args.policy_b, "b")
-    if (split_a, how_a) != (split_b, how_b):
-        raise UserError(f"the sides were evaluated differently: {split_a} ({how_a}) against {split_b} ({how_b})")
+    split_a, prior_a, check_a, pol_a, a = _side(args.a, args.policy_a, "a")
+    split_b, prior_b, check_b, pol_b, b = _side(args.b, args.policy_b, "b")
+    # Another split or prior is another set of flights; another landing check is the same flights
+    # judged by another veto, which is what comparing two checks is for.
+    if (split_a, prior_a) != (split_b, prior_b):
+        raise UserError(f"the sides were evaluated differently: {split_a} (prior {prior_a}) against "
+                        f"{split_b} (prior {prior_b})")
+    checks = check_a if check_a == check_b else f"{check_a} ({args.name_a}) / {check_b} ({args.name_b})"
     idx = sorted(a.keys() & b.keys())
     if not idx:
         raise UserError("the two sides share no episode index")
     c = paired_comparison([a[i] for i in idx], [b[i] for i in idx])
-    print(f"split {split_a}, {how_a}, {len(idx)} shared episodes ({idx[0]}..{idx[-1]})")
+    print(f"split {split_a}, prior {prior_a}, landing check {checks}, {len(idx)} shared episodes "
+          f"({idx[0]}..{idx[-1]})")
     print(f"{args.name_a} ({pol_a}): {sr_interval([a[i] for i in idx])}")
     print(f"{args.name_b} ({pol_b}): {sr_interval([b[i] for i in idx])}")
     print(format_pair(args.name_a, args.name_b, len(idx), c))

@@ -225,7 +225,8 @@ def main(argv: list[str]) -> int:
                         f"default {Thresholds.stop_threshold})")
     p.add_argument("--landing-check", default="none", choices=LANDING_CHECKS,
                    help="colour: a stop lands only where the colour baseline's detector confirms the named "
-                        "object (flightapp mission's default); none (default here): the policy's own stop, "
+                        "object (flightapp mission's default); learned: where the learned verifier sees it; "
+                        "none (default here): the policy's own stop, "
                         "as the policies are compared")
     p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)

@@ -69,8 +69,8 @@ class ColourLandingCheck:
 class LearnedLandingCheck:
     """The learned verifier (flightapp/verifier.py) on every down view from a nearly level vehicle: a stop
     lands where the views taken within VIEW_RADIUS_M of it, on average, show an object of the named
-    colour and category. A word the verifier never learnt is not judged; if it knows neither, it
-    still refuses a stop over bare ground."""
+    colour and category. An instruction naming a word the verifier never learnt is not judged: every
+    stop lands, as with no check."""
 
     name = "learned"
     VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
@@ -83,19 +83,24 @@ class LearnedLandingCheck:
         self._model = load_verifier(path or DEFAULT_VERIFIER)
         self._threshold = DEFAULT_THRESHOLD
         self._words: tuple[str, str] = ("", "")
+        self._judged = True
         self._records: list[tuple[float, float, float, float | None, float | None]] = []
 
     def reset(self, instruction: str) -> None:
+        from flightapp.verifier import knows_words
         from sim.scenario import parse_target
 
         colour, category = parse_target(instruction)
         self._words = (colour or "", category or "")
+        self._judged = knows_words(self._model.config, *self._words)
         self._records = []
 
     def observe(self, obs: Observation) -> None:
         from flightapp.verifier import verdicts
 
         lo, hi = self.ALTITUDE_RANGE_M
+        if not self._judged:
+            return
         speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
         if not (lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
             return
@@ -106,6 +111,8 @@ class LearnedLandingCheck:
     def confirms(self, north_m: float, east_m: float) -> bool:
         from flightapp.verifier import Verdict
 
+        if not self._judged:
+            return True
         near = [r for r in self._records if math.hypot(r[0] - north_m, r[1] - east_m) <= self.VIEW_RADIUS_M]
         if not near:
             return False

@@ -45,7 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the one shipped in the package)")
     p.add_argument("--landing-check", default="colour", choices=LANDING_CHECKS,
                    help="colour (default): the policy's stop lands only where the colour baseline's detector "
-                        "confirms the named object below; none: the policy's stop lands as it is")
+                        "confirms the named object below; learned: only where the learned verifier "
+                        "(flightapp train-verifier) sees it below; none: the policy's stop lands as it is")
     p.add_argument("--log-dir", default="logs", help="where the MCAP goes (default logs/)")
     p.add_argument("--json", action="store_true", help="print the outcome as one JSON object")
     p.add_argument("--lockstep", action="store_true", help="in-process sim, faster than real time, no MAVLink")

@@ -110,6 +110,14 @@ class Verdict:
                                             for p in (self.category, self.colour))
 
 
+def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:
+    """Whether the verifier learnt every word the instruction names ("" names none). Objects in a colour
+    or of a kind it never saw it mostly calls OTHER, and "something" is weaker on them: a check on the
+    known word alone lost 5 unseen-object landings of 144 and won 1 (docs/experiments.md, session 33)."""
+    return ((not colour or colour in config.colours[:-1])
+            and (not category or category in config.categories[:-2]))
+
+
 def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
              category: str) -> list[Verdict]:
     """The verifier's answer for each view about one (colour, category) pair."""

@@ -42,10 +42,23 @@ def test_compare_joins_slices_by_index_and_counts_the_disagreements(tmp_path: Pa
                         "neither 0; sign test p = 0.62")
 
 
+def test_compare_sets_two_landing_checks_side_by_side_on_the_same_flights(tmp_path: Path) -> None:
+    a = report(tmp_path / "a.json", {0: "ok", 1: "ok", 2: "far"}, landing_check="learned")
+    b = report(tmp_path / "b.json", {0: "ok", 1: "far", 2: "far"})
+    proc = flightapp("compare", "--a", a, "--b", b, "--name-a", "check", "--name-b", "plain")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == ("split seen, prior benchmark, landing check learned (check) / none (plain), "
+                        "3 shared episodes (0..2)")
+    assert "both succeed 1, only check 1, only plain 0, neither 1" in lines[3]
+
+
 def test_compare_bad_input_is_a_one_line_error(tmp_path: Path) -> None:
     a = report(tmp_path / "a.json", {0: "ok"})
     other_split = report(tmp_path / "u.json", {0: "ok"}, split="unseen-object")
     assert_one_line_error(flightapp("compare", "--a", a, "--b", other_split), "seen", "unseen-object")
+    other_prior = report(tmp_path / "p.json", {0: "ok"}, prior="scenario")
+    assert_one_line_error(flightapp("compare", "--a", a, "--b", other_prior), "benchmark", "scenario")
     disjoint = report(tmp_path / "d.json", {5: "ok"})
     assert_one_line_error(flightapp("compare", "--a", a, "--b", disjoint), "no episode")
     (tmp_path / "bad.json").write_text("{not json")

@@ -1,4 +1,4 @@
-"""The landing check against the simulator: a stop over a same-colour object of another size is refused."""
+"""The landing checks against the simulator: a stop over a same-colour object of another size is refused."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import asyncio
 import math
 from pathlib import Path
 
+import pytest
 from flightapp.cameras import SimCameraSource
 from flightapp.inprocess_vehicle import InProcessVehicle
 from flightapp.landing_check import make_landing_check
@@ -59,8 +60,9 @@ def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path) -> tuple[Miss
     return result, " ".join(m.data.message for m in read_messages(log.path, ["/events"]))
 
 
-def test_the_colour_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_truck_land(
-        tmp_path: Path) -> None:
+@pytest.mark.parametrize("check", ["colour", "learned"])
+def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_truck_land(
+        check: str, tmp_path: Path) -> None:
     world = default_scenario().world()
     truck = world.target
     car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
@@ -68,9 +70,19 @@ def test_the_colour_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_ove
     # Without the check the stop over the car lands: it is the check that refuses it.
     unchecked, _ = _fly_to((car.north, car.east), "none", tmp_path)
     assert unchecked.landed and unchecked.policy_stopped
-    refused, events = _fly_to((car.north, car.east), "colour", tmp_path)
-    assert not refused.landed and "refused: the colour landing check has not confirmed the target" in events
-    landed, events = _fly_to((truck.north, truck.east), "colour", tmp_path)
+    refused, events = _fly_to((car.north, car.east), check, tmp_path)
+    assert not refused.landed and f"refused: the {check} landing check has not confirmed the target" in events
+    landed, events = _fly_to((truck.north, truck.east), check, tmp_path)
     assert landed.landed and landed.policy_stopped and "refused" not in events
     end = landed.final_position_ned
     assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
+
+
+def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_learnt() -> None:
+    check = make_landing_check("learned")
+    assert check is not None
+    check.reset("land on the red truck")
+    assert not check.confirms(0.0, 0.0)  # nothing seen there yet
+    # silver is held out of everything the verifier was taught: the check lets the policy decide
+    check.reset("land on the silver truck")
+    assert check.confirms(0.0, 0.0)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from flightapp.verifier import (GROUND_M_PER_PX, NONE, VIEW_PX, Verifier, VerifierConfig, VerifierError,
-                                load_verifier, metric_view, save_verifier, verdicts)
+                                knows_words, load_verifier, metric_view, save_verifier, verdicts)
 from flightapp.verifier_train import render_views, score, train_verifier
 from sim.camera import FOCAL_PX, IMAGE_SIZE
 
@@ -56,6 +56,9 @@ def test_words_the_verifier_never_learnt_are_not_judged() -> None:
     assert v.category is None and v.colour is None
     v = verdicts(model, imgs, np.array([12.0]), "red", "truck")[0]
     assert v.category is not None and v.colour is not None
+    cfg = model.config
+    assert knows_words(cfg, "red", "truck") and knows_words(cfg, "", "truck")
+    assert not knows_words(cfg, "silver", "truck") and not knows_words(cfg, "red", "boat")
 
 
 def test_training_on_rendered_views_teaches_objects_from_bare_ground() -> None:
