@@ -1,13 +1,14 @@
-"""A classical landing check: a policy's stop lands only on what a colour-and-size detector has confirmed.
+"""Landing checks: a policy's stop lands only on what a detector beside it has confirmed below.
 
 FreqNav's remaining failures are landings on a same-colour object of another category (a red car
 taken for the red truck): its features do not bind size to the category word. The colour baseline
 (flightapp/baseline_policy.py) measures each blob in the nadir view in metres and rejects the wrong
-footprint. The check runs that perception on every observation the policy sees and keeps its
+footprint. The colour check runs that perception on every observation the policy sees and keeps its
 candidate map; when the policy asks to stop, the runner lands only if the check has confirmed the
 named object within CONFIRM_RADIUS_M of the vehicle, and otherwise flies on (the policy is asked
 again, and during a search the lead it was following is dropped once it has hovered there long
-enough). The check only vetoes: where to fly and when to stop stay the policy's.
+enough). The learned check decides the same question with a trained network (flightapp/verifier.py)
+instead of hand-written rules. A check only vetoes: where to fly and when to stop stay the policy's.
 
 It reads only the observation (images, instruction, own state), never the world.
 """
@@ -17,12 +18,15 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from flightapp.baseline_policy import ColourBaselinePolicy, accepted_goal
 from flightapp.policy import Observation
+
+if TYPE_CHECKING:  # the verifier needs torch; the colour check and the baseline do not
+    from flightapp.verifier import Verdict
 
 LANDING_CHECKS = ("colour", "learned", "none")
 DEFAULT_VERIFIER = str(Path(__file__).parent / "checkpoints" / "verifier")
@@ -32,7 +36,9 @@ CONFIRM_RADIUS_M = 8.0  # a stop this far from the confirmed object is refused (
 class LandingCheck(Protocol):
     name: str
 
-    def reset(self, instruction: str) -> None: ...
+    def reset(self, instruction: str) -> str | None:
+        """Start a mission; a line for the flight log if the check will not judge this instruction."""
+        ...
 
     def observe(self, obs: Observation) -> None:
         """Take one observation (every one the policy is shown, so the evidence builds up on the approach)."""
@@ -52,9 +58,10 @@ class ColourLandingCheck:
         self._baseline = ColourBaselinePolicy()
         self._confirmed: tuple[float, float] | None = None
 
-    def reset(self, instruction: str) -> None:
+    def reset(self, instruction: str) -> str | None:
         self._baseline.reset(instruction)
         self._confirmed = None
+        return None
 
     def observe(self, obs: Observation) -> None:
         # The baseline would pull its choice of candidate toward the prior's area; during a search that
@@ -84,9 +91,9 @@ class LearnedLandingCheck:
         self._threshold = DEFAULT_THRESHOLD
         self._words: tuple[str, str] = ("", "")
         self._judged = True
-        self._records: list[tuple[float, float, float, float | None, float | None]] = []
+        self._records: list[tuple[float, float, Verdict]] = []  # (north, east) of each view, its verdict
 
-    def reset(self, instruction: str) -> None:
+    def reset(self, instruction: str) -> str | None:
         from flightapp.verifier import knows_words
         from sim.scenario import parse_target
 
@@ -94,32 +101,30 @@ class LearnedLandingCheck:
         self._words = (colour or "", category or "")
         self._judged = knows_words(self._model.config, *self._words)
         self._records = []
+        if self._judged:
+            return None
+        return (f"the learned landing check does not judge {' '.join(w for w in self._words if w)!r}: "
+                "the verifier never learnt a word of it, so the policy's stops land unchecked")
 
     def observe(self, obs: Observation) -> None:
         from flightapp.verifier import verdicts
 
         lo, hi = self.ALTITUDE_RANGE_M
-        if not self._judged:
-            return
         speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
-        if not (lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
+        if not (self._judged and lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
             return
         v = verdicts(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
-        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), v.something,
-                              v.category, v.colour))
+        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), v))
 
     def confirms(self, north_m: float, east_m: float) -> bool:
-        from flightapp.verifier import Verdict
+        from flightapp.verifier import mean_verdict
 
         if not self._judged:
             return True
-        near = [r for r in self._records if math.hypot(r[0] - north_m, r[1] - east_m) <= self.VIEW_RADIUS_M]
+        near = [v for n, e, v in self._records if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
         if not near:
             return False
-        mean = Verdict(float(np.mean([r[2] for r in near])),
-                       None if near[0][3] is None else float(np.mean([r[3] for r in near])),
-                       None if near[0][4] is None else float(np.mean([r[4] for r in near])))
-        return mean.matches(self._threshold)
+        return mean_verdict(near).matches(self._threshold)
 
 
 def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float) -> bool:

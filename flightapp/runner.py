@@ -193,8 +193,8 @@ class MissionRunner:
         if self.log is not None:
             self.log.clock_ns = self._t_ns  # everything logged from here on shares the runner's clock
         self.policy.reset(self.spec.instruction)
-        if self.landing_check is not None:
-            self.landing_check.reset(self.spec.instruction)
+        if self.landing_check is not None and (note := self.landing_check.reset(self.spec.instruction)):
+            self._event(note, "WARN")
         self._log_json("/mission/spec", self.spec.to_dict())
         start = self.clock.now()
         self._last_answer_s = start

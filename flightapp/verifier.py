@@ -16,8 +16,8 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-import numpy as np
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -108,6 +108,15 @@ class Verdict:
         """An object is there and neither known word is refused (below ``threshold``)."""
         return self.something > 0.5 and all(p is None or p >= threshold
                                             for p in (self.category, self.colour))
+
+
+def mean_verdict(views: list[Verdict]) -> Verdict:
+    """The average of several views' verdicts on the same words (a word judged in one is judged in all)."""
+    def mean(ps: list[float | None]) -> float | None:
+        return None if ps[0] is None else float(np.mean(ps))
+
+    return Verdict(float(np.mean([v.something for v in views])), mean([v.category for v in views]),
+                   mean([v.colour for v in views]))
 
 
 def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:

@@ -225,12 +225,13 @@ def main(argv: list[str]) -> int:
 
     p = ArgumentParser(prog="flightapp train-verifier", description=__doc__)
     p.add_argument("--out", default="runs/verifier", help="checkpoint directory")
-    p.add_argument("--worlds", type=int, default=3000, help="training worlds (about 13 views each)")
+    p.add_argument("--worlds", type=int, default=2000,
+                   help="training worlds (about 13 views each; 2000, with 2500 steps, made the shipped one)")
     p.add_argument("--test-worlds", type=int, default=300)
     p.add_argument("--splits", nargs="+", default=["seen", "broad"], choices=("seen", "wide", "broad"),
                    help="training splits, taken in turn (broad's other categories teach 'other')")
     p.add_argument("--randomize", action="store_true", help="recolour each training world's ground")
-    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--steps", type=int, default=2500)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)

@@ -45,13 +45,14 @@ class GoAndStop:
         return PolicyResult(Waypoint(max(-1.0, min(5.0, fwd)), dz, turn), stop, True)
 
 
-def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path) -> tuple[MissionResult, str]:
+def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path,
+            instruction: str = "land on the red truck") -> tuple[MissionResult, str]:
     scenario = default_scenario()
     sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
     log = FlightLog.open(tmp_path, f"check-{check}")
     try:
         camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
-        spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=110))
+        spec = MissionSpec(instruction, timeouts=Timeouts(max_steps=110))
         runner = MissionRunner(InProcessVehicle(sim), camera, GoAndStop(goal), spec, log=log,
                                config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(check))
         result = asyncio.run(runner.run())
@@ -78,11 +79,21 @@ def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_tru
     assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
 
 
+def test_the_learned_check_lets_a_stop_land_unchecked_and_logs_why_when_it_never_learnt_a_word(
+        tmp_path: Path) -> None:
+    car = next(o for o in default_scenario().world().objects if o.category == "car" and o.colour == "red")
+    result, events = _fly_to((car.north, car.east), "learned", tmp_path, "land on the silver car")
+    assert result.landed and result.policy_stopped
+    assert "does not judge 'silver car'" in events and "refused" not in events
+
+
 def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_learnt() -> None:
     check = make_landing_check("learned")
     assert check is not None
-    check.reset("land on the red truck")
+    assert check.reset("land on the red truck") is None
     assert not check.confirms(0.0, 0.0)  # nothing seen there yet
-    # silver is held out of everything the verifier was taught: the check lets the policy decide
-    check.reset("land on the silver truck")
+    # silver is held out of everything the verifier was taught: the check lets the policy decide, and
+    # says so in the flight log
+    note = check.reset("land on the silver truck")
+    assert note is not None and "'silver truck'" in note and "unchecked" in note
     assert check.confirms(0.0, 0.0)
