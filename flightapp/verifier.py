@@ -41,6 +41,15 @@ class VerifierConfig:
     channels: tuple[int, ...] = (32, 64, 96, 128)
     hidden: int = 256
 
+    @property
+    def category_words(self) -> tuple[str, ...]:
+        """The categories an instruction can name (OTHER and NONE are answers, not words)."""
+        return self.categories[:-2]
+
+    @property
+    def colour_words(self) -> tuple[str, ...]:
+        return self.colours[:-1]
+
 
 def metric_view(images: torch.Tensor, altitude_m: torch.Tensor) -> torch.Tensor:
     """(B, 3, VIEW_PX, VIEW_PX) views, GROUND_M_PER_PX per pixel of ground about the nadir, from (B, 3, 224,
@@ -123,8 +132,8 @@ def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:
     """Whether the verifier learnt every word the instruction names ("" names none). Objects in a colour
     or of a kind it never saw it mostly calls OTHER, and "something" is weaker on them: a check on the
     known word alone lost 5 unseen-object landings of 144 and won 1 (docs/experiments.md, session 33)."""
-    return ((not colour or colour in config.colours[:-1])
-            and (not category or category in config.categories[:-2]))
+    return ((not colour or colour in config.colour_words)
+            and (not category or category in config.category_words))
 
 
 def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
@@ -137,8 +146,8 @@ def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour
     p_cat = cat_logits.softmax(-1).numpy()
     p_col = col_logits.softmax(-1).numpy()
     # a word the verifier was never shown is not judged (OTHER is any object outside its vocabulary)
-    ci = cfg.categories.index(category) if category in cfg.categories[:-2] else None
-    ki = cfg.colours.index(colour) if colour in cfg.colours[:-1] else None
+    ci = cfg.categories.index(category) if category in cfg.category_words else None
+    ki = cfg.colours.index(colour) if colour in cfg.colour_words else None
     none = cfg.categories.index(NONE)
     return [Verdict(1.0 - float(p_cat[i, none]), None if ci is None else float(p_cat[i, ci]),
                     None if ki is None else float(p_col[i, ki])) for i in range(len(images))]

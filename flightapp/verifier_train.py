@@ -80,9 +80,9 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
         for obj in world.objects:
             r, a = OBJECT_OFFSET_M * math.sqrt(rng.random()), rng.uniform(-math.pi, math.pi)
             shoot(rig, obj.north + r * math.cos(a), obj.east + r * math.sin(a))
-            cats.append(cfg.categories.index(obj.category) if obj.category in cfg.categories[:-2]
+            cats.append(cfg.categories.index(obj.category) if obj.category in cfg.category_words
                         else cfg.categories.index(OTHER))
-            cols.append(cfg.colours.index(obj.colour) if obj.colour in cfg.colours[:-1]
+            cols.append(cfg.colours.index(obj.colour) if obj.colour in cfg.colour_words
                         else cfg.colours.index(OTHER))
             raw_cats.append(obj.category)
             raw_cols.append(obj.colour)
