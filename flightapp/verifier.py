@@ -145,7 +145,8 @@ def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour
                                        torch.from_numpy(np.asarray(altitude_m, np.float32)))
     p_cat = cat_logits.softmax(-1).numpy()
     p_col = col_logits.softmax(-1).numpy()
-    # a word the verifier was never shown is not judged (OTHER is any object outside its vocabulary)
+    # a word not named ("") or never learnt is not judged (OTHER is any object outside its vocabulary;
+    # the learned landing check does not ask at all about an instruction with an unlearnt word)
     ci = cfg.categories.index(category) if category in cfg.category_words else None
     ki = cfg.colours.index(colour) if colour in cfg.colour_words else None
     none = cfg.categories.index(NONE)
