@@ -25,6 +25,11 @@ from flightapp.errors import UserError
 TRAIN_SEED_BASE = 400_000
 TEST_SEED_BASE = 500_000
 ALTITUDE_RANGE_M = (6.0, 30.0)
+# FreqNav stops from 8-16 m, where the down view holds a long object only in part and tall ones loom:
+# the shipped verifier named the category of 52 % of held-out object views from 6-10 m against 80-84 %
+# from higher up (docs/experiments.md, session 34), so half of all views are taken that low.
+LOW_ALTITUDE_M = (6.0, 14.0)
+LOW_SHARE = 0.5
 OBJECT_OFFSET_M = 7.0  # FreqNav's right stops lie a median 5.6 m from the target's centre (seen 48..143)
 EMPTY_CLEAR_M = 12.0
 EMPTY_PER_WORLD = 4
@@ -67,7 +72,7 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
     images, alts, cats, cols, raw_cats, raw_cols = [], [], [], [], [], []
 
     def shoot(rig: CameraRig, north: float, east: float) -> None:
-        alt = rng.uniform(*ALTITUDE_RANGE_M)
+        alt = rng.uniform(*(LOW_ALTITUDE_M if rng.random() < LOW_SHARE else ALTITUDE_RANGE_M))
         tilt = np.radians(rng.uniform(-TILT_DEG, TILT_DEG, 2))
         q = _quaternion(rng.uniform(-math.pi, math.pi), float(tilt[0]), float(tilt[1]))
         images.append(rig.render_view("down", np.array([north, east, -alt]), q)[0])
@@ -225,13 +230,13 @@ def main(argv: list[str]) -> int:
 
     p = ArgumentParser(prog="flightapp train-verifier", description=__doc__)
     p.add_argument("--out", default="runs/verifier", help="checkpoint directory")
-    p.add_argument("--worlds", type=int, default=2000,
-                   help="training worlds (about 13 views each; 2000, with 2500 steps, made the shipped one)")
+    p.add_argument("--worlds", type=int, default=3000,
+                   help="training worlds (about 13 views each; 3000, with 5000 steps, made the shipped one)")
     p.add_argument("--test-worlds", type=int, default=300)
     p.add_argument("--splits", nargs="+", default=["seen", "broad"], choices=("seen", "wide", "broad"),
                    help="training splits, taken in turn (broad's other categories teach 'other')")
     p.add_argument("--randomize", action="store_true", help="recolour each training world's ground")
-    p.add_argument("--steps", type=int, default=2500)
+    p.add_argument("--steps", type=int, default=5000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
