@@ -26,7 +26,7 @@ TRAIN_SEED_BASE = 400_000
 TEST_SEED_BASE = 500_000
 ALTITUDE_RANGE_M = (6.0, 30.0)
 # FreqNav stops from 8-16 m, where the down view holds a long object only in part and tall ones loom:
-# the shipped verifier named the category of 52 % of held-out object views from 6-10 m against 80-84 %
+# session 33's verifier named the category of 52 % of held-out object views from 6-10 m against 80-84 %
 # from higher up (docs/experiments.md, session 34), so half of all views are taken that low.
 LOW_ALTITUDE_M = (6.0, 14.0)
 LOW_SHARE = 0.5
