@@ -8,7 +8,9 @@ candidate map; when the policy asks to stop, the runner lands only if the check 
 named object within CONFIRM_RADIUS_M of the vehicle, and otherwise flies on (the policy is asked
 again, and during a search the lead it was following is dropped once it has hovered there long
 enough). The learned check decides the same question with a trained network (flightapp/verifier.py)
-instead of hand-written rules. A check only vetoes: where to fly and when to stop stay the policy's.
+instead of hand-written rules. A check vetoes; the learned one can also say where it has confirmed the
+target, and after refused stops the runner moves the prior's area there (flightapp/runner.py). When
+to stop stays the policy's.
 
 It reads only the observation (images, instruction, own state), never the world.
 """
@@ -48,6 +50,11 @@ class LandingCheck(Protocol):
         """Whether the named object is confirmed at this ground point (local north/east, m)."""
         ...
 
+    def confirmed_spot(self) -> tuple[float, float] | None:
+        """A ground point (north, east) where a stop would be confirmed, for the runner to send the policy
+        to after refused stops; None: nowhere yet, or the check leaves where to fly to the policy."""
+        ...
+
 
 class ColourLandingCheck:
     """The colour baseline's detector and candidate map (not its flying) as a landing check."""
@@ -72,6 +79,11 @@ class ColourLandingCheck:
     def confirms(self, north_m: float, east_m: float) -> bool:
         return is_confirmed_at(self._confirmed, north_m, east_m)
 
+    def confirmed_spot(self) -> tuple[float, float] | None:
+        # freqnav-assisted hands FreqNav the baseline's confirmed object itself
+        # (flightapp/assisted_policy.py); the colour check's rows are kept as they were measured
+        return None
+
 
 class LearnedLandingCheck:
     """The learned verifier (flightapp/verifier.py) on every down view from a nearly level vehicle: a stop
@@ -83,6 +95,10 @@ class LearnedLandingCheck:
     VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
     ALTITUDE_RANGE_M = (6.0, 30.0)  # as it was taught (flightapp/verifier_train.py)
     MAX_SPEED_M_S = 6.0  # the airframe leans ~1 deg per m/s (taught up to 4 deg; a few more move the view ~1 m)
+    # One view that matches is not yet a place to send the policy to; views of one fly-over lie ~5 m apart
+    # (5 m/s, one a second), so its neighbours are sought wider than VIEW_RADIUS_M.
+    SPOT_MIN_VIEWS = 2
+    SPOT_RADIUS_M = 8.0
 
     def __init__(self, path: str | None = None) -> None:
         from flightapp.verifier import DEFAULT_THRESHOLD, load_verifier
@@ -125,6 +141,28 @@ class LearnedLandingCheck:
         if not near:
             return False
         return mean_verdict(near).matches(self._threshold)
+
+    def confirmed_spot(self) -> tuple[float, float] | None:
+        """Of the views that match on their own, the ground point of the one whose neighbours (within
+        SPOT_RADIUS_M, SPOT_MIN_VIEWS at least) match most surely: their least probable judged word is
+        highest there."""
+        from flightapp.verifier import mean_verdict
+
+        if not self._judged or not self._records:
+            return None
+        points = np.array([(n, e) for n, e, _ in self._records])
+        best, best_p = None, 0.0
+        for n, e, v in self._records:
+            if not v.matches(self._threshold):
+                continue
+            near = np.flatnonzero(np.hypot(points[:, 0] - n, points[:, 1] - e) <= self.SPOT_RADIUS_M)
+            if len(near) < self.SPOT_MIN_VIEWS:
+                continue
+            mean = mean_verdict([self._records[j][2] for j in near])
+            p = min(q for q in (mean.something, mean.category, mean.colour) if q is not None)
+            if mean.matches(self._threshold) and p > best_p:
+                best, best_p = (n, e), p
+        return best
 
 
 def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float) -> bool:

@@ -42,6 +42,11 @@ from mission.state_machine import (
 if TYPE_CHECKING:
     from flightapp.landing_check import LandingCheck
 
+# FreqNav refused over the wrong object lingers there (docs/experiments.md, session 34); after this many
+# refused stops the prior's area moves to where the landing check has confirmed the target, if anywhere
+# (a HANDOVER_RADIUS_M area, as freqnav-assisted hands over to the baseline's confirmed object).
+REFUSALS_BEFORE_HANDOVER = 3
+
 # Modes the autopilot may show as a consequence of each app command (PX4 goes TAKEOFF -> HOLD by
 # itself, LAND -> disarmed/READY, RTL -> LAND ...). Any other change while airborne is the pilot.
 _EXPECTED_MODES: dict[str, frozenset[str]] = {
@@ -185,6 +190,8 @@ class MissionRunner:
         self._search: SearchPlan | None = None
         self._leads = LeadTracker()  # used only while a search pattern stands in for the prior
         self.landing_check = landing_check  # vetoes stops on unconfirmed objects (flightapp/landing_check.py)
+        self._refusals = 0
+        self._handover: tuple[float, float] | None = None  # the check's confirmed spot, after refused stops
         self.latest: dict[str, object] = {}  # for the monitor: last observation/result/setpoint
 
     # -- main loop ---------------------------------------------------------------------------
@@ -283,7 +290,13 @@ class MissionRunner:
 
     def _rough_target(self, north: float, east: float, yaw: float) -> RoughTarget | None:
         """The operator's rough target; for a policy that needs a prior at every step (FreqNav) and
-        an operator who gave no area, the current point of a search pattern (mission/search.py)."""
+        an operator who gave no area, the current point of a search pattern (mission/search.py); once
+        the landing check has refused stops and confirmed the target elsewhere, an area there."""
+        if self._handover is not None:
+            from flightapp.assisted_policy import HANDOVER_RADIUS_M
+
+            north_m, east_m = self._handover
+            return RoughTarget(north_m=north_m, east_m=east_m, radius_m=HANDOVER_RADIUS_M)
         rough = self.spec.rough_target
         if (rough is not None and rough.has_position) or not getattr(self.policy, "needs_prior", False):
             return rough
@@ -326,7 +339,23 @@ class MissionRunner:
             return result
         self._event(f"stop p={result.stop_prob:.2f} refused: the {self.landing_check.name} landing check has "
                     "not confirmed the target below")
+        self._refusals += 1
+        if self._refusals >= REFUSALS_BEFORE_HANDOVER:
+            self._hand_over(self.landing_check.confirmed_spot())
         return replace(result, stop_prob=0.0)
+
+    def _hand_over(self, spot: tuple[float, float] | None) -> None:
+        """The prior's area moves to the check's confirmed spot (or its surest one, as it changes)."""
+        from flightapp.landing_check import CONFIRM_RADIUS_M
+
+        assert self.landing_check is not None
+        if spot is None:
+            return
+        if self._handover is not None and math.dist(spot, self._handover) <= CONFIRM_RADIUS_M:
+            return  # the same object
+        self._handover = spot
+        self._event(f"the {self.landing_check.name} landing check confirmed the target at ({spot[0]:.0f}, "
+                    f"{spot[1]:.0f}) m after {self._refusals} refused stops: the prior's area moves there")
 
     async def _ask_policy(self, obs: Observation) -> PolicyResult | None:
         """Ask with a deadline. Lockstep: inline (no sim time passes). Wall clock: in a worker thread;

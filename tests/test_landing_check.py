@@ -21,6 +21,19 @@ from sim.sitl import scenario_vehicle_kwargs
 from sim.vehicle import SimVehicle
 
 
+def _steer(obs: Observation, goal: tuple[float, float], low_m: float, stop: bool) -> PolicyResult:
+    """Toward a ground point at 25 m, down to ``low_m`` within 15 m of it; a stop over it if ``stop``."""
+    dn, de = goal[0] - obs.position_ned[0], goal[1] - obs.position_ned[1]
+    dist = math.hypot(dn, de)
+    bearing = math.atan2(de, dn) - obs.yaw_rad
+    bearing = math.atan2(math.sin(bearing), math.cos(bearing))
+    fwd = dist * math.cos(bearing)
+    turn = max(-0.7, min(0.7, bearing)) if dist > 4.0 else 0.0
+    dz = max(-2.0, min(2.0, obs.altitude_m - (low_m if dist < 15.0 else 25.0)))
+    p_stop = 0.9 if stop and dist < 2.5 and obs.altitude_m < low_m + 4.0 else 0.0
+    return PolicyResult(Waypoint(max(-1.0, min(5.0, fwd)), dz, turn), p_stop, True)
+
+
 class GoAndStop:
     """Flies to a fixed ground point, descends to 12 m over it and asks to stop there: a policy that has
     taken whatever stands at that point for the target."""
@@ -34,26 +47,41 @@ class GoAndStop:
         pass
 
     def predict(self, obs: Observation) -> PolicyResult:
-        dn, de = self.goal[0] - obs.position_ned[0], self.goal[1] - obs.position_ned[1]
-        dist = math.hypot(dn, de)
-        bearing = math.atan2(de, dn) - obs.yaw_rad
-        bearing = math.atan2(math.sin(bearing), math.cos(bearing))
-        fwd = dist * math.cos(bearing)
-        turn = max(-0.7, min(0.7, bearing)) if dist > 4.0 else 0.0
-        dz = max(-2.0, min(2.0, obs.altitude_m - (12.0 if dist < 15.0 else 25.0)))
-        stop = 0.9 if dist < 2.5 and obs.altitude_m < 16.0 else 0.0
-        return PolicyResult(Waypoint(max(-1.0, min(5.0, fwd)), dz, turn), stop, True)
+        return _steer(obs, self.goal, 12.0, stop=True)
 
 
-def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path,
-            instruction: str = "land on the red truck") -> tuple[MissionResult, str]:
+class PassThenStop(GoAndStop):
+    """Passes over ``over`` at 20 m without stopping, then stops over ``goal``, but flies to the centre of
+    the prior's area and stops there once the runner gives it one (it is given none at first)."""
+
+    name = "pass-then-stop"
+
+    def __init__(self, over: tuple[float, float], goal: tuple[float, float]) -> None:
+        super().__init__(goal)
+        self.over = over
+        self.passed = False
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        if obs.prior is not None and obs.prior.distance_m is not None:
+            a = obs.yaw_rad + obs.prior.eta_rad
+            centre = (obs.position_ned[0] + obs.prior.distance_m * math.cos(a),
+                      obs.position_ned[1] + obs.prior.distance_m * math.sin(a))
+            return _steer(obs, centre, 12.0, stop=True)
+        self.passed = self.passed or math.dist(self.over, obs.position_ned[:2]) < 3.0
+        if self.passed:
+            return _steer(obs, self.goal, 12.0, stop=True)
+        return _steer(obs, self.over, 20.0, stop=False)
+
+
+def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path, instruction: str = "land on the red truck",
+            policy: GoAndStop | None = None, max_steps: int = 110) -> tuple[MissionResult, str]:
     scenario = default_scenario()
     sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
     log = FlightLog.open(tmp_path, f"check-{check}")
     try:
         camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
-        spec = MissionSpec(instruction, timeouts=Timeouts(max_steps=110))
-        runner = MissionRunner(InProcessVehicle(sim), camera, GoAndStop(goal), spec, log=log,
+        spec = MissionSpec(instruction, timeouts=Timeouts(max_steps=max_steps))
+        runner = MissionRunner(InProcessVehicle(sim), camera, policy or GoAndStop(goal), spec, log=log,
                                config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(check))
         result = asyncio.run(runner.run())
     finally:
@@ -77,6 +105,25 @@ def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_tru
     assert landed.landed and landed.policy_stopped and "refused" not in events
     end = landed.final_position_ned
     assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
+
+
+def test_after_refused_stops_the_learned_check_sends_the_policy_to_the_target_it_confirmed_on_the_way(
+        tmp_path: Path) -> None:
+    world = default_scenario().world()
+    truck = world.target
+    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
+    assert truck is not None
+    policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
+    result, events = _fly_to((car.north, car.east), "learned", tmp_path, policy=policy, max_steps=170)
+    assert policy.passed and "refused" in events
+    assert "landing check confirmed the target at" in events and "the prior's area moves there" in events
+    assert result.landed and result.policy_stopped
+    end = result.final_position_ned
+    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 8.0
+    # the colour check leaves where to fly to the policy: it stays over the car, refused
+    policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
+    result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
+    assert not result.landed and "refused" in events and "moves there" not in events
 
 
 def test_the_learned_check_lets_a_stop_land_unchecked_and_logs_why_when_it_never_learnt_a_word(
