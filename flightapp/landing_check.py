@@ -88,8 +88,9 @@ class ColourLandingCheck:
 class LearnedLandingCheck:
     """The learned verifier (flightapp/verifier.py) on every down view from a nearly level vehicle: a stop
     lands where the views taken within VIEW_RADIUS_M of it, on average, show an object of the named
-    colour and category. An instruction naming a word the verifier never learnt is not judged: every
-    stop lands, as with no check."""
+    colour and category. A word the verifier never learnt is judged by its attribute head (the read colour
+    and size against the colour and size lexicons); an instruction naming a word it can judge neither way
+    is not judged: every stop lands, as with no check."""
 
     name = "learned"
     VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
@@ -110,17 +111,18 @@ class LearnedLandingCheck:
         self._records: list[tuple[float, float, Verdict]] = []  # (north, east) of each view, its verdict
 
     def reset(self, instruction: str) -> str | None:
-        from flightapp.verifier import knows_words
+        from flightapp.verifier import judges_words
         from sim.scenario import parse_target
 
         colour, category = parse_target(instruction)
         self._words = (colour or "", category or "")
-        self._judged = knows_words(self._model.config, *self._words)
+        self._judged = judges_words(self._model.config, *self._words)
         self._records = []
         if self._judged:
             return None
         return (f"the learned landing check does not judge {' '.join(w for w in self._words if w)!r}: "
-                "the verifier never learnt a word of it, so the policy's stops land unchecked")
+                "the verifier neither learnt a word of it nor can read it against a lexicon, "
+                "so the policy's stops land unchecked")
 
     def observe(self, obs: Observation) -> None:
         from flightapp.verifier import verdicts

@@ -9,6 +9,13 @@ the altitude, and a small CNN that keeps the layout names the category (or "othe
 "none") and the colour of what lies under the vehicle. The named words are compared with its answer
 only afterwards, so a wrong word cannot steer what it sees. Trained by `flightapp train-verifier`
 on views rendered by the camera stub (flightapp/verifier_train.py).
+
+A word it never learnt (the unseen-object split's orange, silver, boat, bicycle) it cannot name; an
+optional attribute head, fitted afterwards on the frozen network, reads what such a word can still be
+checked against: the rendered colour and the size in metres of the object under the vehicle. The
+named word's look then comes from the general tables a pretrained model would know (the CSS colour
+lexicon, flightapp/freqnav/lexicon.py, and the size lexicon, flightapp/freqnav/size_lexicon.py), never
+from the simulator's palette or size table.
 """
 
 from __future__ import annotations
@@ -29,6 +36,12 @@ VIEW_PX = 128  # 32 m of ground about the nadir: FreqNav stops a median 5-6 m fr
 # the runner sending FreqNav to what the check confirmed, the wrong landings 0.2 let through (0.20-0.28)
 # are refused at a cost of no right one (docs/experiments.md, session 35).
 DEFAULT_THRESHOLD = 0.3
+ATTRIBUTES = ("red", "green", "blue", "log length", "log width", "log height")  # rgb in 0..1, sizes in m
+# The attribute head's spread on held-out objects: ~20 RGB units on an orange object, 0.2-0.3 in log length
+# (flightapp/verifier_train.py attribute_report). 0.2 in log size, not 0.3: a boat's views then pass
+# 78 % (54) and a van's 45 % (18); 0.15-0.25 differ little (docs/experiments.md, session 36).
+COLOUR_SIGMA_RGB = 30.0
+SIZE_SIGMA_LOG = 0.2
 NONE = "none"
 OTHER = "other"
 SEEN_CATEGORIES = ("truck", "car", "van", "bus", "tent", "container")
@@ -43,6 +56,9 @@ class VerifierConfig:
     colours: tuple[str, ...] = (*SEEN_COLOURS, OTHER)
     channels: tuple[int, ...] = (32, 64, 96, 128)
     hidden: int = 256
+    # (name, r, g, b) of the colours the attribute head was taught, as rendered; () = no attribute head.
+    # An unlearnt colour word competes with these for the colour the head reads.
+    taught_colours: tuple[tuple[str, int, int, int], ...] = ()
 
     @property
     def category_words(self) -> tuple[str, ...]:
@@ -52,6 +68,10 @@ class VerifierConfig:
     @property
     def colour_words(self) -> tuple[str, ...]:
         return self.colours[:-1]
+
+    @property
+    def has_attributes(self) -> bool:
+        return bool(self.taught_colours)
 
 
 def metric_view(images: torch.Tensor, altitude_m: torch.Tensor) -> torch.Tensor:
@@ -89,6 +109,9 @@ class Verifier(nn.Module):
         self.trunk = nn.Sequential(nn.Linear(2 * c_in + 1, config.hidden), nn.GELU())
         self.category_head = nn.Linear(config.hidden, len(config.categories))
         self.colour_head = nn.Linear(config.hidden, len(config.colours))
+        self.attribute_head: AttributeHead | None = None
+        if config.has_attributes:
+            self.attribute_head = AttributeHead(config.hidden + 2 * c_in + 1, c_in)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
         ramp = torch.linspace(-1.0, 1.0, VIEW_PX)
@@ -101,11 +124,57 @@ class Verifier(nn.Module):
 
     def forward_metric(self, views: torch.Tensor, altitude_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 3, VIEW_PX, VIEW_PX) metric views (0..255) -> (category, colour) logits."""
+        h = self.features(views, altitude_m)[:, :self.config.hidden]
+        return self.category_head(h), self.colour_head(h)
+
+    def features(self, views: torch.Tensor, altitude_m: torch.Tensor) -> torch.Tensor:
+        """(B, hidden + 2 C + 1): the trunk's features, then the pooled stem and the altitude."""
+        return self.stem_and_features(views, altitude_m)[1]
+
+    def stem_and_features(self, views: torch.Tensor, altitude_m: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stem's (B, C, 8, 8) map and ``features``."""
         x = (views / 255.0 - self.mean) / self.std
         f = self.stem(torch.cat([x, self.coords.expand(len(x), -1, -1, -1)], dim=1))
         # the top of a 3 m bus is nearer the camera than the ground is: the altitude sets how much bigger
-        h = self.trunk(torch.cat([f.mean((2, 3)), f.amax((2, 3)), (altitude_m / 20.0).unsqueeze(1)], dim=1))
-        return self.category_head(h), self.colour_head(h)
+        pooled = torch.cat([f.mean((2, 3)), f.amax((2, 3)), (altitude_m / 20.0).unsqueeze(1)], dim=1)
+        return f, torch.cat([self.trunk(pooled), pooled], dim=1)
+
+    def read_metric(self, views: torch.Tensor, altitude_m: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Category and colour logits, and the ATTRIBUTES (None without an attribute head), in one pass."""
+        f, z = self.stem_and_features(views, altitude_m)
+        h = z[:, :self.config.hidden]
+        attrs = None if self.attribute_head is None else self.attribute_head(f, z, views)
+        return self.category_head(h), self.colour_head(h), attrs
+
+
+class AttributeHead(nn.Module):
+    """The ATTRIBUTES of what lies under the vehicle, fitted on a frozen Verifier's stem and features. The
+    colour is the view's own pixels where a learnt attention over a 2 m grid puts the object, corrected:
+    from the pooled features alone, taught to name colours rather than to measure them, a silver object
+    reads as white or as grey (docs/experiments.md, session 36)."""
+
+    GRID = 16
+
+    def __init__(self, n_features: int, channels: int) -> None:
+        super().__init__()
+        self.attend_features = nn.Conv2d(channels, 1, 1)
+        self.attend_pixels = nn.Conv2d(3, 1, 3, padding=1)
+        self.mlp = nn.Sequential(nn.Linear(n_features + 3, 256), nn.GELU(), nn.Linear(256, len(ATTRIBUTES)))
+        self.register_buffer("feature_mean", torch.zeros(n_features))
+        self.register_buffer("feature_std", torch.ones(n_features))
+
+    def forward(self, stem: torch.Tensor, features: torch.Tensor, views: torch.Tensor) -> torch.Tensor:
+        """(B, C, 8, 8) stem map, (B, n_features) features, (B, 3, VIEW_PX, VIEW_PX) views -> (B, 6)."""
+        import torch.nn.functional as F
+
+        rgb = F.avg_pool2d(views / 255.0, VIEW_PX // self.GRID)
+        logits = F.interpolate(self.attend_features(stem), size=rgb.shape[-2:], mode="nearest")
+        w = (logits + self.attend_pixels(rgb)).flatten(1).softmax(-1)
+        colour = (rgb.flatten(2) * w[:, None]).sum(-1)
+        out = self.mlp(torch.cat([(features - self.feature_mean) / self.feature_std, colour], dim=1))
+        return torch.cat([colour + out[:, :3], out[:, 3:]], dim=1)
 
 
 @dataclass(frozen=True)
@@ -132,29 +201,91 @@ def mean_verdict(views: list[Verdict]) -> Verdict:
 
 
 def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:
-    """Whether the verifier learnt every word the instruction names ("" names none). Objects in a colour
-    or of a kind it never saw it mostly calls OTHER, and "something" is weaker on them: a check on the
-    known word alone lost 5 unseen-object landings of 144 and won 1 (docs/experiments.md, session 33)."""
+    """Whether the verifier learnt every word the instruction names ("" names none)."""
     return ((not colour or colour in config.colour_words)
             and (not category or category in config.category_words))
+
+
+def judges_words(config: VerifierConfig, colour: str, category: str) -> bool:
+    """Whether every named word is learnt or, with an attribute head, in the colour or size lexicon.
+    Objects in a colour or of a kind the classifier never saw it mostly calls OTHER: a check on the known
+    word alone lost 5 unseen-object landings of 144 and won 1 (docs/experiments.md, session 33)."""
+    from flightapp.freqnav.lexicon import LEXICON_RGB
+    from flightapp.freqnav.size_lexicon import SIZES_M
+
+    if knows_words(config, colour, category):
+        return True
+    return (config.has_attributes and (not colour or colour in config.colour_words or colour in LEXICON_RGB)
+            and (not category or category in config.category_words or category in SIZES_M))
+
+
+def colour_probability(rgb: np.ndarray, named_rgb: np.ndarray, taught_rgb: np.ndarray) -> float:
+    """How surely a read colour (0..255) is the named one rather than any taught colour: a softmax over
+    squared RGB distances (COLOUR_SIGMA_RGB), the named colour last among the candidates."""
+    d2 = ((np.vstack([taught_rgb, named_rgb]) - rgb) ** 2).sum(1)
+    e = np.exp(-(d2 - d2.min()) / (2 * COLOUR_SIGMA_RGB ** 2))
+    return float(e[-1] / e.sum())
+
+
+def size_probability(log_size: np.ndarray, named_size_m: tuple[float, float, float],
+                     taught_sizes_m: np.ndarray) -> float:
+    """How surely a read footprint (log length, log width) is the named kind's rather than a taught kind's
+    (sizes in m, all from the lexicon): a softmax over squared log-size distances (SIZE_SIGMA_LOG). Alone,
+    a Gaussian about the lexicon's boat (6.0 x 2.3 m) accepts 96 % of views of a van (5.3 x 2.0) and 90 %
+    of a car's; the height is left out: the head reads it poorly, and a lexicon's heights are loosest."""
+    ref = np.log(np.vstack([np.asarray(taught_sizes_m, float).reshape(-1, 3), named_size_m])[:, :2])
+    d2 = ((ref - log_size[:2]) ** 2).sum(1)
+    e = np.exp(-(d2 - d2.min()) / (2 * SIZE_SIGMA_LOG ** 2))
+    return float(e[-1] / e.sum())
 
 
 def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
              category: str) -> list[Verdict]:
     """The verifier's answer for each view about one (colour, category) pair."""
+    alt = torch.from_numpy(np.asarray(altitude_m, np.float32))
+    with torch.inference_mode():
+        views = metric_view(torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float(), alt)
+    return metric_verdicts(model, views, alt, colour, category)
+
+
+def metric_verdicts(model: Verifier, views: torch.Tensor, altitude_m: torch.Tensor, colour: str,
+                    category: str) -> list[Verdict]:
+    """``verdicts`` of (B, 3, VIEW_PX, VIEW_PX) metric views."""
+    from flightapp.freqnav.lexicon import LEXICON_RGB
+    from flightapp.freqnav.size_lexicon import SIZES_M
+
     cfg = model.config
     with torch.inference_mode():
-        cat_logits, col_logits = model(torch.from_numpy(np.ascontiguousarray(images)),
-                                       torch.from_numpy(np.asarray(altitude_m, np.float32)))
+        cat_logits, col_logits, attrs = model.read_metric(views, altitude_m)
     p_cat = cat_logits.softmax(-1).numpy()
     p_col = col_logits.softmax(-1).numpy()
-    # a word not named ("") or never learnt is not judged (OTHER is any object outside its vocabulary;
-    # the learned landing check does not ask at all about an instruction with an unlearnt word)
-    ci = cfg.categories.index(category) if category in cfg.category_words else None
-    ki = cfg.colours.index(colour) if colour in cfg.colour_words else None
+    a = None if attrs is None else attrs.numpy()
+    learnt_colour = colour in cfg.colour_words
+    taught_rgb = np.array([rgb for _, *rgb in cfg.taught_colours], np.float64).reshape(-1, 3)
+    n_words = len(cfg.category_words)
+    taught_sizes = np.array([SIZES_M[w] for w in cfg.category_words if w in SIZES_M]).reshape(-1, 3)
+
+    def category_p(i: int) -> float | None:
+        if category in cfg.category_words:
+            j = cfg.categories.index(category)
+            if learnt_colour or not colour:
+                return float(p_cat[i, j])
+            # an object in an unlearnt colour reads OTHER (that class spans every untaught look), so its
+            # kind is read among the taught kinds
+            return float(p_cat[i, j] / p_cat[i, :n_words].sum())
+        if a is not None and category in SIZES_M:
+            return size_probability(a[i, 3:], SIZES_M[category], taught_sizes)
+        return None  # not named, or never learnt and not judgeable
+
+    def colour_p(i: int) -> float | None:
+        if learnt_colour:
+            return float(p_col[i, cfg.colours.index(colour)])
+        if a is not None and colour in LEXICON_RGB:
+            return colour_probability(255.0 * a[i, :3], 255.0 * np.asarray(LEXICON_RGB[colour]), taught_rgb)
+        return None
+
     none = cfg.categories.index(NONE)
-    return [Verdict(1.0 - float(p_cat[i, none]), None if ci is None else float(p_cat[i, ci]),
-                    None if ki is None else float(p_col[i, ki])) for i in range(len(images))]
+    return [Verdict(1.0 - float(p_cat[i, none]), category_p(i), colour_p(i)) for i in range(len(views))]
 
 
 class VerifierError(ValueError):
@@ -179,7 +310,8 @@ def load_verifier(path: str | Path) -> Verifier:
     path = Path(path)
     try:
         raw = json.loads((path / "config.json").read_text())
-        cfg = VerifierConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+        cfg = VerifierConfig(**{k: tuple(tuple(x) if isinstance(x, list) else x for x in v)
+                                if isinstance(v, list) else v for k, v in raw.items()})
         model = Verifier(cfg)
         model.load_state_dict(load_file(str(path / "weights.safetensors")))
     except (OSError, ValueError, TypeError, KeyError, RuntimeError, SafetensorError) as e:

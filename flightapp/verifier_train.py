@@ -6,6 +6,10 @@ Each world of a training split gives one view above each of its objects (the nad
 OBJECT_OFFSET_M of the object's centre) and EMPTY_PER_WORLD views of ground near them with no
 object centre within EMPTY_CLEAR_M (buildings and trees may be there: they are "none" too). Views at
 OBJECT_OFFSET_M..EMPTY_CLEAR_M are not shown: there "under the vehicle" is a matter of definition.
+
+`--attributes-for DIR` instead fits the attribute head (flightapp/verifier.py ATTRIBUTES) on DIR's
+frozen verifier: the rendered colour and the size of each object under the vehicle, taught on the
+training splits' 22 colours and ~90 kinds and reported on the unseen-object split's held-out ones.
 """
 
 from __future__ import annotations
@@ -13,13 +17,14 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
+from sim.world import WorldObject
 
 # Scenario seeds apart from collection's, evaluation's and pretrain-size-view's (200_000, 300_000).
 TRAIN_SEED_BASE = 400_000
@@ -34,6 +39,36 @@ OBJECT_OFFSET_M = 7.0  # FreqNav's right stops lie a median 5.6 m from the targe
 EMPTY_CLEAR_M = 12.0
 EMPTY_PER_WORLD = 4
 TILT_DEG = 4.0  # roll and pitch of a vehicle that is nearly hovering
+# The attribute head is taught on objects repainted in any RGB as well as the 22 named colours: taught only
+# those, it reads a silver object as white or as grey, the nearest it knows (docs/experiments.md, session 36).
+# No paint comes within HELD_OUT_MARGIN of a held-out colour, as rendered or in the lexicon.
+PAINT_SHARE = 0.5
+HELD_OUT_MARGIN = 60.0
+PAINTED = "painted"
+
+
+@dataclass(frozen=True)
+class _Painted(WorldObject):
+    """An object drawn in a colour of its own."""
+
+    paint: tuple[int, int, int] = (0, 0, 0)
+
+    @property
+    def rgb(self) -> tuple[int, int, int]:
+        return self.paint
+
+
+def _paint(rng: np.random.Generator) -> tuple[int, int, int]:
+    from flightapp.freqnav.lexicon import LEXICON_RGB
+    from sim.scenario import HELD_OUT_COLOURS
+    from sim.world import COLOURS
+
+    avoid = np.array([COLOURS[c] for c in HELD_OUT_COLOURS]
+                     + [255 * np.asarray(LEXICON_RGB[c]) for c in HELD_OUT_COLOURS if c in LEXICON_RGB])
+    while True:
+        rgb = rng.integers(0, 256, 3)
+        if np.linalg.norm(avoid - rgb, axis=1).min() >= HELD_OUT_MARGIN:
+            return int(rgb[0]), int(rgb[1]), int(rgb[2])
 
 
 @dataclass(frozen=True)
@@ -46,6 +81,7 @@ class VerifierViews:
     colour: np.ndarray  # (N,) int64, index into VerifierConfig.colours; -1 for "none"
     raw_category: np.ndarray  # (N,) str: the world's own words, for the score ("" for none)
     raw_colour: np.ndarray
+    attributes: np.ndarray  # (N, len(ATTRIBUTES)) float32: the object's rgb / 255 and log size (0 for none)
 
 
 def _quaternion(yaw: float, roll: float, pitch: float) -> np.ndarray:
@@ -58,8 +94,9 @@ def _quaternion(yaw: float, roll: float, pitch: float) -> np.ndarray:
 
 
 def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.random.Generator,
-                 randomize: bool, progress: bool = False) -> VerifierViews:
-    """Views over ``worlds`` scenarios, taken in turn from each of ``splits``."""
+                 randomize: bool, progress: bool = False, paint_share: float = 0.0) -> VerifierViews:
+    """Views over ``worlds`` scenarios, taken in turn from each of ``splits``; ``paint_share`` of the objects
+    repainted in a random RGB (their colour class OTHER, their raw colour PAINTED)."""
     import torch
     from tqdm import tqdm
 
@@ -69,7 +106,7 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
 
     cfg = VerifierConfig()
     chunks: list[np.ndarray] = []
-    images, alts, cats, cols, raw_cats, raw_cols = [], [], [], [], [], []
+    images, alts, cats, cols, raw_cats, raw_cols, attrs = [], [], [], [], [], [], []
 
     def shoot(rig: CameraRig, north: float, east: float) -> None:
         alt = rng.uniform(*(LOW_ALTITUDE_M if rng.random() < LOW_SHARE else ALTITUDE_RANGE_M))
@@ -80,6 +117,10 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
 
     for i in tqdm(range(worlds), desc="render", unit="world", file=sys.stderr, disable=not progress):
         world = random_scenario(seed_base + i, splits[i % len(splits)]).world()
+        if paint_share > 0:
+            world = replace(world, objects=tuple(
+                _Painted(**{f: getattr(o, f) for f in WorldObject.__dataclass_fields__}, paint=_paint(rng))
+                if rng.random() < paint_share else o for o in world.objects))
         rig = CameraRig(world, ground_tint=random_ground_tint(rng) if randomize else None)
         centres = np.array([(o.north, o.east) for o in world.objects])
         for obj in world.objects:
@@ -87,10 +128,12 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
             shoot(rig, obj.north + r * math.cos(a), obj.east + r * math.sin(a))
             cats.append(cfg.categories.index(obj.category) if obj.category in cfg.category_words
                         else cfg.categories.index(OTHER))
-            cols.append(cfg.colours.index(obj.colour) if obj.colour in cfg.colour_words
+            painted = isinstance(obj, _Painted)
+            cols.append(cfg.colours.index(obj.colour) if obj.colour in cfg.colour_words and not painted
                         else cfg.colours.index(OTHER))
             raw_cats.append(obj.category)
-            raw_cols.append(obj.colour)
+            raw_cols.append(PAINTED if painted else obj.colour)
+            attrs.append([*(c / 255.0 for c in obj.rgb), *np.log([obj.length, obj.width, obj.height])])
         shot = 0
         for _ in range(20 * EMPTY_PER_WORLD):
             if shot == EMPTY_PER_WORLD:
@@ -105,6 +148,7 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
             cols.append(-1)
             raw_cats.append("")
             raw_cols.append("")
+            attrs.append([0.0] * 6)
             shot += 1
         if images and (len(images) >= 512 or i == worlds - 1):
             # resample as they come: 224 px views of 40k objects would not fit in memory
@@ -117,7 +161,7 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
         raise UserError("no views rendered: ask for at least one world")
     views = np.concatenate(chunks)
     return VerifierViews(views, np.array(alts, np.float32), np.array(cats), np.array(cols),
-                         np.array(raw_cats), np.array(raw_cols))
+                         np.array(raw_cats), np.array(raw_cols), np.array(attrs, np.float32))
 
 
 @dataclass(frozen=True)
@@ -225,6 +269,91 @@ def train_verifier(train: VerifierViews, test: VerifierViews, steps: int, batch:
     return model
 
 
+def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # type: ignore[no-untyped-def]
+                       progress: bool = False):
+    """A copy of ``model`` (frozen) with an attribute head fitted to ``train``'s object views."""
+    import torch
+    from tqdm import tqdm
+
+    from flightapp.verifier import Verifier
+    from sim.world import ALL_COLOURS
+
+    obj = np.flatnonzero(train.colour >= 0)
+    if len(obj) == 0:
+        raise UserError("no object views rendered: ask for more worlds")
+    taught = sorted(set(train.raw_colour[obj]) - {PAINTED})
+    out = Verifier(replace(model.config, taught_colours=tuple((n, *ALL_COLOURS[n]) for n in taught)))
+    missing, unexpected = out.load_state_dict(model.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("attribute_") for k in missing), (missing, unexpected)
+    out.eval()
+    torch.manual_seed(seed)
+    # stem, features and views of three headings of each view (a quarter turn, a half turn mirrored):
+    # any is as likely
+    cache: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
+    with torch.inference_mode():
+        for turns, flip in ((0, False), (1, False), (2, True)):
+            parts = []
+            for k in range(0, len(obj), 256):
+                x = torch.rot90(torch.from_numpy(train.views[obj[k:k + 256]]).permute(0, 3, 1, 2), turns,
+                                dims=(2, 3))
+                x = x.flip(3) if flip else x
+                f, z = out.stem_and_features(x.float(), torch.from_numpy(train.altitude_m[obj[k:k + 256]]))
+                parts.append((f.half(), z, x))
+            cache.append(tuple(torch.cat([p[j] for p in parts]) for j in range(3)))  # type: ignore[misc]
+    head = out.attribute_head
+    head.feature_mean.copy_(cache[0][1].mean(0))
+    head.feature_std.copy_(cache[0][1].std(0) + 1e-4)
+    y = torch.from_numpy(train.attributes[obj])
+    weight = torch.tensor([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])  # a colour is checked more finely than a size
+    opt = torch.optim.AdamW(head.parameters(), 1e-3, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=max(steps, 20))
+    gen = torch.Generator().manual_seed(seed)
+    for step in tqdm(range(steps), desc="attributes", unit="step", file=sys.stderr, disable=not progress):
+        f, z, x = cache[step % len(cache)]
+        idx = torch.randint(len(z), (256,), generator=gen)
+        pred = head(f[idx].float(), z[idx], x[idx].float())
+        loss = (((pred - y[idx]) ** 2) * weight).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return out.eval()
+
+
+def attribute_report(model, test: VerifierViews) -> list[str]:  # type: ignore[no-untyped-def]
+    """What the attribute head reads on each held-out colour and kind, next to the lexicons' figures."""
+    import torch
+
+    from flightapp.freqnav.lexicon import LEXICON_RGB
+    from flightapp.freqnav.size_lexicon import SIZES_M
+    from sim.scenario import HELD_OUT_CATEGORIES, HELD_OUT_COLOURS
+
+    attrs = []
+    with torch.inference_mode():
+        for k in range(0, len(test.views), 256):
+            x = torch.from_numpy(test.views[k:k + 256]).permute(0, 3, 1, 2).float()
+            attrs.append(model.read_metric(x, torch.from_numpy(test.altitude_m[k:k + 256]))[2].numpy())
+    a = np.concatenate(attrs)
+    lines = []
+    for word in HELD_OUT_COLOURS:
+        sel = test.raw_colour == word
+        if sel.any():
+            rgb, true = 255 * a[sel, :3], 255 * test.attributes[sel, :3]
+            lines.append(f"{word} ({sel.sum()} views): read rgb {rgb.mean(0).round().astype(int).tolist()} "
+                         f"(rendered {true[0].round().astype(int).tolist()}, lexicon "
+                         f"{(255 * np.asarray(LEXICON_RGB[word])).round().astype(int).tolist()}), "
+                         f"rms error {np.sqrt(((rgb - true) ** 2).mean()):.0f}")
+    for word in HELD_OUT_CATEGORIES:
+        sel = test.raw_category == word
+        if sel.any():
+            read, world = (" x ".join(f"{v:.1f}" for v in np.exp(x[sel, 3:].mean(0)))
+                           for x in (a, test.attributes))
+            lines.append(f"{word} ({sel.sum()} views): read {read} m (world {world}, lexicon "
+                         f"{' x '.join(f'{v:.1f}' for v in SIZES_M[word])}), spread in log length "
+                         f"{a[sel, 3].std():.2f}")
+    return lines
+
+
 def main(argv: list[str]) -> int:
     from flightapp.verifier import DEFAULT_THRESHOLD, save_verifier
 
@@ -236,6 +365,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--splits", nargs="+", default=["seen", "broad"], choices=("seen", "wide", "broad"),
                    help="training splits, taken in turn (broad's other categories teach 'other')")
     p.add_argument("--randomize", action="store_true", help="recolour each training world's ground")
+    p.add_argument("--attributes-for", metavar="DIR",
+                   help="fit only the attribute head, on DIR's frozen verifier (held out: unseen-object)")
     p.add_argument("--steps", type=int, default=5000)
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -251,6 +382,8 @@ def main(argv: list[str]) -> int:
     t0 = time.perf_counter()
     rng = np.random.default_rng(a.seed)
     splits = tuple(a.splits)
+    if a.attributes_for:
+        return _fit_attributes(a, splits, rng, t0)
     train = render_views(splits, TRAIN_SEED_BASE, a.worlds, rng, a.randomize, progress=True)
     test = render_views(splits, TEST_SEED_BASE, a.test_worlds, rng, False, progress=True)
     print(f"rendered {len(train.views)} training and {len(test.views)} held-out views "
@@ -265,4 +398,26 @@ def main(argv: list[str]) -> int:
           f"{s.empty_rejected:.1f} %; {time.perf_counter() - t0:.0f} s in all")
     print("accepted, named <- shown: " + ", ".join(f"{k} {v:.0f} %" for k, v in s.confusions.items()))
     print(f"verifier: {a.out}")
+    return 0
+
+
+def _fit_attributes(a, splits: tuple[str, ...], rng: np.random.Generator,  # type: ignore[no-untyped-def]
+                    t0: float) -> int:
+    from flightapp.verifier import VerifierError, load_verifier, save_verifier
+
+    try:
+        base = load_verifier(a.attributes_for)
+    except VerifierError as e:
+        raise UserError(str(e)) from None
+    train = render_views(splits, TRAIN_SEED_BASE, a.worlds, rng, a.randomize, progress=True,
+                         paint_share=PAINT_SHARE)
+    test = render_views(("unseen-object",), TEST_SEED_BASE, a.test_worlds, rng, False, progress=True)
+    print(f"rendered {len(train.views)} training and {len(test.views)} unseen-object views "
+          f"in {time.perf_counter() - t0:.0f} s")
+    model = fit_attribute_head(base, train, a.steps, a.seed, progress=True)
+    for line in attribute_report(model, test):
+        print("held out: " + line)
+    save_verifier(model, Path(a.out), {"attributes_for": str(a.attributes_for), "splits": " ".join(splits),
+                                       "worlds": str(a.worlds), "steps": str(a.steps)})
+    print(f"verifier with attribute head: {a.out} ({time.perf_counter() - t0:.0f} s in all)")
     return 0

@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import asyncio
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 from flightapp.cameras import SimCameraSource
 from flightapp.inprocess_vehicle import InProcessVehicle
-from flightapp.landing_check import make_landing_check
+from flightapp.landing_check import DEFAULT_VERIFIER, LandingCheck, LearnedLandingCheck, make_landing_check
 from flightapp.mcap_log import FlightLog
 from flightapp.mcap_read import read_messages
 from flightapp.policy import Observation, PolicyResult
 from flightapp.runner import MissionResult, MissionRunner, RunnerConfig
+from flightapp.verifier import Verifier, load_verifier, save_verifier
 from mission.action import Waypoint
 from mission.spec import MissionSpec, Timeouts
 from sim.scenario import default_scenario
@@ -73,16 +75,18 @@ class PassThenStop(GoAndStop):
         return _steer(obs, self.over, 20.0, stop=False)
 
 
-def _fly_to(goal: tuple[float, float], check: str, tmp_path: Path, instruction: str = "land on the red truck",
-            policy: GoAndStop | None = None, max_steps: int = 110) -> tuple[MissionResult, str]:
+def _fly_to(goal: tuple[float, float], check: str | LandingCheck, tmp_path: Path,
+            instruction: str = "land on the red truck", policy: GoAndStop | None = None,
+            max_steps: int = 110) -> tuple[MissionResult, str]:
     scenario = default_scenario()
     sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
-    log = FlightLog.open(tmp_path, f"check-{check}")
+    log = FlightLog.open(tmp_path, f"check-{check if isinstance(check, str) else check.name}")
     try:
         camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
         spec = MissionSpec(instruction, timeouts=Timeouts(max_steps=max_steps))
         runner = MissionRunner(InProcessVehicle(sim), camera, policy or GoAndStop(goal), spec, log=log,
-                               config=RunnerConfig(fly_abort=False), landing_check=make_landing_check(check))
+                               config=RunnerConfig(fly_abort=False),
+                               landing_check=make_landing_check(check) if isinstance(check, str) else check)
         result = asyncio.run(runner.run())
     finally:
         log.close()
@@ -126,21 +130,45 @@ def test_after_refused_stops_the_learned_check_sends_the_policy_to_the_target_it
     assert not result.landed and "refused" in events and "moves there" not in events
 
 
-def test_the_learned_check_lets_a_stop_land_unchecked_and_logs_why_when_it_never_learnt_a_word(
+def _without_attribute_head(tmp_path: Path) -> LearnedLandingCheck:
+    shipped = load_verifier(DEFAULT_VERIFIER)
+    plain = Verifier(replace(shipped.config, taught_colours=()))
+    plain.load_state_dict(shipped.state_dict(), strict=False)
+    save_verifier(plain, tmp_path / "plain", {})
+    return LearnedLandingCheck(str(tmp_path / "plain"))
+
+
+def test_without_an_attribute_head_the_learned_check_lets_a_stop_land_unchecked_and_logs_why(
         tmp_path: Path) -> None:
     car = next(o for o in default_scenario().world().objects if o.category == "car" and o.colour == "red")
-    result, events = _fly_to((car.north, car.east), "learned", tmp_path, "land on the silver car")
+    result, events = _fly_to((car.north, car.east), _without_attribute_head(tmp_path), tmp_path,
+                             "land on the silver car")
     assert result.landed and result.policy_stopped
     assert "does not judge 'silver car'" in events and "refused" not in events
 
 
-def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_learnt() -> None:
+def test_the_learned_check_judges_a_held_out_colour_by_the_colour_it_reads(tmp_path: Path) -> None:
+    # silver is held out of everything the verifier was taught; its attribute head reads the colour, and
+    # CSS silver is nearer a silver truck than any taught colour is
+    world = default_scenario().world()
+    red = world.target
+    silver = next(o for o in world.objects if o.category == "truck" and o.colour == "silver")
+    assert red is not None and red.category == "truck"
+    refused, events = _fly_to((red.north, red.east), "learned", tmp_path, "land on the silver truck")
+    assert not refused.landed and "refused" in events and "does not judge" not in events
+    landed, events = _fly_to((silver.north, silver.east), "learned", tmp_path, "land on the silver truck")
+    assert landed.landed and landed.policy_stopped and "refused" not in events
+
+
+def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_learnt(tmp_path: Path) -> None:
     check = make_landing_check("learned")
     assert check is not None
     assert check.reset("land on the red truck") is None
     assert not check.confirms(0.0, 0.0)  # nothing seen there yet
-    # silver is held out of everything the verifier was taught: the check lets the policy decide, and
-    # says so in the flight log
-    note = check.reset("land on the silver truck")
+    assert check.reset("land on the silver truck") is None  # the attribute head reads silver
+    # without it, silver is a word the check cannot judge: it lets the policy decide, and says so in the
+    # flight log
+    plain = _without_attribute_head(tmp_path)
+    note = plain.reset("land on the silver truck")
     assert note is not None and "'silver truck'" in note and "unchecked" in note
-    assert check.confirms(0.0, 0.0)
+    assert plain.confirms(0.0, 0.0)

@@ -8,9 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from flightapp.verifier import (GROUND_M_PER_PX, NONE, VIEW_PX, Verifier, VerifierConfig, VerifierError,
-                                knows_words, load_verifier, metric_view, save_verifier, verdicts)
-from flightapp.verifier_train import render_views, score, train_verifier
+from flightapp.freqnav.lexicon import LEXICON_RGB
+from flightapp.freqnav.size_lexicon import SIZES_M
+from flightapp.verifier import (DEFAULT_THRESHOLD, GROUND_M_PER_PX, NONE, VIEW_PX, Verifier, VerifierConfig,
+                                VerifierError, colour_probability, judges_words, knows_words, load_verifier,
+                                metric_view, save_verifier, size_probability, verdicts)
+from flightapp.verifier_train import fit_attribute_head, render_views, score, train_verifier
+from sim.world import ALL_COLOURS
 from sim.camera import FOCAL_PX, IMAGE_SIZE
 
 
@@ -74,3 +78,83 @@ def test_training_on_rendered_views_teaches_objects_from_bare_ground() -> None:
     # bare ground is a third of the views; telling it from an object needs the pixels, not the prior
     assert s.empty_rejected > 70.0 and s.own_accepted > 50.0
     assert s.category_accuracy > untrained.category_accuracy + 20.0
+
+
+def test_an_unlearnt_colour_is_read_against_the_lexicon_and_the_taught_colours() -> None:
+    taught = np.array([ALL_COLOURS[n] for n in ("red", "yellow", "white", "grey")], float)
+    orange = 255 * np.asarray(LEXICON_RGB["orange"])
+    # as the world renders orange (245, 125, 25): nearer CSS orange (255, 165, 0) than any taught colour
+    assert colour_probability(np.array([245.0, 125.0, 25.0]), orange, taught) > 0.5
+    # a yellow object is refused at the landing bar (CSS orange lies 49 RGB units from the world's yellow)
+    assert colour_probability(np.array(ALL_COLOURS["yellow"], float), orange, taught) < DEFAULT_THRESHOLD
+    assert colour_probability(np.array(ALL_COLOURS["red"], float), orange, taught) < 0.01
+
+
+def test_an_unlearnt_kind_is_read_against_the_size_lexicon_and_the_taught_kinds() -> None:
+    boat = SIZES_M["boat"]  # 6.0 x 2.3 m
+    taught = np.array([SIZES_M[w] for w in ("truck", "car", "van", "bus", "tent", "container")])
+    assert size_probability(np.log(boat), boat, taught) > DEFAULT_THRESHOLD
+    assert size_probability(np.log([6.0, 2.3, 9.0]), boat, taught) > DEFAULT_THRESHOLD  # height: not judged
+    # what a taught kind's footprint reads as is that kind, not a boat
+    for kind in ("car", "van", "truck", "bus"):
+        assert size_probability(np.log(SIZES_M[kind]), boat, taught) < DEFAULT_THRESHOLD
+    assert size_probability(np.log([1.8, 0.6, 1.1]), SIZES_M["bicycle"], taught) > 0.99
+
+
+def test_with_an_attribute_head_lexicon_words_are_judged_and_others_still_not() -> None:
+    plain = VerifierConfig()
+    with_head = VerifierConfig(taught_colours=(("red", 200, 30, 35),))
+    assert not judges_words(plain, "silver", "truck") and not judges_words(plain, "red", "boat")
+    assert judges_words(with_head, "silver", "truck") and judges_words(with_head, "orange", "bicycle")
+    assert judges_words(with_head, "red", "truck")
+    assert not judges_words(with_head, "zorblax", "truck") and not judges_words(with_head, "red", "gizmo")
+
+
+def test_the_attribute_head_learns_to_read_colour_and_size_and_round_trips(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    train = render_views(("seen", "broad"), 400_000, 40, rng, randomize=False)
+    torch.manual_seed(0)
+    base = Verifier(VerifierConfig()).eval()
+    obj = train.colour >= 0
+    x = torch.from_numpy(train.views[obj]).permute(0, 3, 1, 2).float()
+    alt = torch.from_numpy(train.altitude_m[obj])
+    y = train.attributes[obj]
+
+    def rms(model: Verifier) -> tuple[float, float]:
+        with torch.inference_mode():
+            a = model.read_metric(x, alt)[2].numpy()
+        return (float(np.sqrt(((a[:, :3] - y[:, :3]) ** 2).mean())),
+                float(np.sqrt(((a[:, 3:5] - y[:, 3:5]) ** 2).mean())))
+
+    untrained = fit_attribute_head(base, train, steps=0, seed=0)
+    model = fit_attribute_head(base, train, steps=300, seed=0)
+    assert model.config.has_attributes and "red" in [c[0] for c in model.config.taught_colours]
+    (rgb0, size0), (rgb1, size1) = rms(untrained), rms(model)
+    assert rgb1 < 0.5 * rgb0 and size1 < 0.5 * size0
+    # the classifier is the frozen one: its answers do not move
+    imgs = np.random.default_rng(1).integers(0, 255, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
+    assert verdicts(model, imgs, np.array([10.0, 20.0]), "red", "truck") == \
+        verdicts(base, imgs, np.array([10.0, 20.0]), "red", "truck")
+    save_verifier(model, tmp_path / "v", {})
+    back = load_verifier(tmp_path / "v")
+    assert back.config == model.config
+    for colour, category in (("orange", "boat"), ("silver", "truck"), ("red", "bicycle")):
+        here, there = (verdicts(m, imgs, np.array([10.0, 20.0]), colour, category) for m in (model, back))
+        assert here == there and all(v.category is not None and v.colour is not None for v in here)
+
+
+def test_repainted_training_objects_never_come_near_a_held_out_colour() -> None:
+    from flightapp.verifier_train import HELD_OUT_MARGIN, PAINTED, _paint
+    from sim.world import COLOURS
+
+    rng = np.random.default_rng(0)
+    paints = np.array([_paint(rng) for _ in range(3000)], float)
+    for colour in ("orange", "silver"):
+        for look in (np.array(COLOURS[colour], float), 255 * np.asarray(LEXICON_RGB[colour])):
+            assert np.linalg.norm(paints - look, axis=1).min() >= HELD_OUT_MARGIN
+    views = render_views(("seen",), 400_000, 4, rng, randomize=False, paint_share=1.0)
+    obj = views.colour >= 0
+    assert (views.raw_colour[obj] == PAINTED).all()
+    assert (views.colour[obj] == VerifierConfig().colours.index("other")).all()
+    # the labels are each object's own paint, not a palette colour
+    assert len({tuple(a) for a in np.round(255 * views.attributes[obj, :3])}) > 0.8 * obj.sum()
