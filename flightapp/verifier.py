@@ -140,12 +140,13 @@ class Verifier(nn.Module):
         pooled = torch.cat([f.mean((2, 3)), f.amax((2, 3)), (altitude_m / 20.0).unsqueeze(1)], dim=1)
         return f, torch.cat([self.trunk(pooled), pooled], dim=1)
 
-    def read_metric(self, views: torch.Tensor, altitude_m: torch.Tensor
+    def read_metric(self, views: torch.Tensor, altitude_m: torch.Tensor, attributes: bool = True
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Category and colour logits, and the ATTRIBUTES (None without an attribute head), in one pass."""
+        """Category and colour logits, and the ATTRIBUTES (None without an attribute head or when not
+        asked for), in one pass."""
         f, z = self.stem_and_features(views, altitude_m)
         h = z[:, :self.config.hidden]
-        attrs = None if self.attribute_head is None else self.attribute_head(f, z, views)
+        attrs = None if self.attribute_head is None or not attributes else self.attribute_head(f, z, views)
         return self.category_head(h), self.colour_head(h), attrs
 
 
@@ -256,7 +257,9 @@ def metric_verdicts(model: Verifier, views: torch.Tensor, altitude_m: torch.Tens
 
     cfg = model.config
     with torch.inference_mode():
-        cat_logits, col_logits, attrs = model.read_metric(views, altitude_m)
+        # words the classifier learnt are judged by it alone: the head is not run for them
+        cat_logits, col_logits, attrs = model.read_metric(views, altitude_m,
+                                                          attributes=not knows_words(cfg, colour, category))
     p_cat = cat_logits.softmax(-1).numpy()
     p_col = col_logits.softmax(-1).numpy()
     a = None if attrs is None else attrs.numpy()

@@ -283,7 +283,9 @@ def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # ty
         raise UserError("no object views rendered: ask for more worlds")
     taught = sorted(set(train.raw_colour[obj]) - {PAINTED})
     out = Verifier(replace(model.config, taught_colours=tuple((n, *ALL_COLOURS[n]) for n in taught)))
-    missing, unexpected = out.load_state_dict(model.state_dict(), strict=False)
+    # a head ``model`` already has is not carried over: the fit starts afresh
+    frozen = {k: v for k, v in model.state_dict().items() if not k.startswith("attribute_head.")}
+    missing, unexpected = out.load_state_dict(frozen, strict=False)
     assert not unexpected and all(k.startswith("attribute_") for k in missing), (missing, unexpected)
     out.eval()
     torch.manual_seed(seed)
