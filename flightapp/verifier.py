@@ -220,12 +220,17 @@ def judges_words(config: VerifierConfig, colour: str, category: str) -> bool:
             and (not category or category in config.category_words or category in SIZES_M))
 
 
+def _last_candidate_share(read: np.ndarray, candidates: np.ndarray, sigma: float) -> float:
+    """The softmax share of the last candidate by squared distance to ``read`` (a Gaussian per candidate)."""
+    d2 = ((candidates - read) ** 2).sum(1)
+    e = np.exp(-(d2 - d2.min()) / (2 * sigma ** 2))
+    return float(e[-1] / e.sum())
+
+
 def colour_probability(rgb: np.ndarray, named_rgb: np.ndarray, taught_rgb: np.ndarray) -> float:
     """How surely a read colour (0..255) is the named one rather than any taught colour: a softmax over
-    squared RGB distances (COLOUR_SIGMA_RGB), the named colour last among the candidates."""
-    d2 = ((np.vstack([taught_rgb, named_rgb]) - rgb) ** 2).sum(1)
-    e = np.exp(-(d2 - d2.min()) / (2 * COLOUR_SIGMA_RGB ** 2))
-    return float(e[-1] / e.sum())
+    squared RGB distances (COLOUR_SIGMA_RGB)."""
+    return _last_candidate_share(rgb, np.vstack([taught_rgb, named_rgb]), COLOUR_SIGMA_RGB)
 
 
 def size_probability(log_size: np.ndarray, named_size_m: tuple[float, float, float],
@@ -235,9 +240,7 @@ def size_probability(log_size: np.ndarray, named_size_m: tuple[float, float, flo
     a Gaussian about the lexicon's boat (6.0 x 2.3 m) accepts 96 % of views of a van (5.3 x 2.0) and 90 %
     of a car's; the height is left out: the head reads it poorly, and a lexicon's heights are loosest."""
     ref = np.log(np.vstack([np.asarray(taught_sizes_m, float).reshape(-1, 3), named_size_m])[:, :2])
-    d2 = ((ref - log_size[:2]) ** 2).sum(1)
-    e = np.exp(-(d2 - d2.min()) / (2 * SIZE_SIGMA_LOG ** 2))
-    return float(e[-1] / e.sum())
+    return _last_candidate_share(log_size[:2], ref, SIZE_SIGMA_LOG)
 
 
 def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
