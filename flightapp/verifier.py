@@ -21,6 +21,7 @@ from the simulator's palette or size table.
 from __future__ import annotations
 
 import json
+from collections.abc import Collection
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -214,10 +215,11 @@ def judges_words(config: VerifierConfig, colour: str, category: str) -> bool:
     from flightapp.freqnav.lexicon import LEXICON_RGB
     from flightapp.freqnav.size_lexicon import SIZES_M
 
-    if knows_words(config, colour, category):
-        return True
-    return (config.has_attributes and (not colour or colour in config.colour_words or colour in LEXICON_RGB)
-            and (not category or category in config.category_words or category in SIZES_M))
+    def judged(word: str, learnt: tuple[str, ...], lexicon: Collection[str]) -> bool:
+        return not word or word in learnt or (config.has_attributes and word in lexicon)
+
+    return (judged(colour, config.colour_words, LEXICON_RGB)
+            and judged(category, config.category_words, SIZES_M))
 
 
 def _last_candidate_share(read: np.ndarray, candidates: np.ndarray, sigma: float) -> float:
@@ -267,9 +269,10 @@ def metric_verdicts(model: Verifier, views: torch.Tensor, altitude_m: torch.Tens
     p_col = col_logits.softmax(-1).numpy()
     a = None if attrs is None else attrs.numpy()
     learnt_colour = colour in cfg.colour_words
-    taught_rgb = np.array([rgb for _, *rgb in cfg.taught_colours], np.float64).reshape(-1, 3)
     n_words = len(cfg.category_words)
-    taught_sizes = np.array([SIZES_M[w] for w in cfg.category_words if w in SIZES_M]).reshape(-1, 3)
+    if a is not None:  # the candidates an unlearnt word competes with
+        taught_rgb = np.array([rgb for _, *rgb in cfg.taught_colours], np.float64).reshape(-1, 3)
+        taught_sizes = np.array([SIZES_M[w] for w in cfg.category_words if w in SIZES_M]).reshape(-1, 3)
 
     def category_p(i: int) -> float | None:
         if category in cfg.category_words:
