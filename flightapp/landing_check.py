@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -28,7 +29,7 @@ from flightapp.baseline_policy import ColourBaselinePolicy, accepted_goal
 from flightapp.policy import Observation
 
 if TYPE_CHECKING:  # the verifier needs torch; the colour check and the baseline do not
-    from flightapp.verifier import Verdict
+    from flightapp.verifier import Reading, Verdict
 
 LANDING_CHECKS = ("colour", "learned", "none")
 DEFAULT_VERIFIER = str(Path(__file__).parent / "checkpoints" / "verifier")
@@ -87,8 +88,8 @@ class ColourLandingCheck:
 
 class LearnedLandingCheck:
     """The learned verifier (flightapp/verifier.py) on every down view from a nearly level vehicle: a stop
-    lands where the views taken within VIEW_RADIUS_M of it, on average, show an object of the named
-    colour and category. A word the verifier never learnt is judged by its attribute head (the read colour
+    lands where the views taken within VIEW_RADIUS_M of it, their reads averaged, show an object of the
+    named colour and category. A word the verifier never learnt is judged by its attribute head (the read colour
     and size against the colour and size lexicons); an instruction naming a word it can judge neither way
     is not judged: every stop lands, as with no check."""
 
@@ -108,7 +109,8 @@ class LearnedLandingCheck:
         self._threshold = DEFAULT_THRESHOLD
         self._words: tuple[str, str] = ("", "")
         self._judged = True
-        self._records: list[tuple[float, float, Verdict]] = []  # (north, east) of each view, its verdict
+        # (north, east) of each view, what the verifier read there, and that read's own verdict
+        self._records: list[tuple[float, float, Reading, Verdict]] = []
 
     def reset(self, instruction: str) -> str | None:
         from flightapp.verifier import judges_words
@@ -125,42 +127,44 @@ class LearnedLandingCheck:
                 "so the policy's stops land unchecked")
 
     def observe(self, obs: Observation) -> None:
-        from flightapp.verifier import verdicts
+        from flightapp.verifier import judge, read_views
 
         lo, hi = self.ALTITUDE_RANGE_M
         speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
         if not (self._judged and lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
             return
-        v = verdicts(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
-        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), v))
+        r = read_views(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
+        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), r,
+                              judge(self._model.config, r, *self._words)))
+
+    def _mean_verdict(self, indices: Sequence[int]) -> Verdict:
+        """The verdict of these views' reads averaged (flightapp/verifier.py mean_reading)."""
+        from flightapp.verifier import judge, mean_reading
+
+        return judge(self._model.config, mean_reading([self._records[j][2] for j in indices]), *self._words)
 
     def confirms(self, north_m: float, east_m: float) -> bool:
-        from flightapp.verifier import mean_verdict
-
         if not self._judged:
             return True
-        near = [v for n, e, v in self._records if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
-        if not near:
-            return False
-        return mean_verdict(near).matches(self._threshold)
+        near = [j for j, (n, e, _, _) in enumerate(self._records)
+                if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
+        return bool(near) and self._mean_verdict(near).matches(self._threshold)
 
     def confirmed_spot(self) -> tuple[float, float] | None:
         """Of the views that match on their own, the ground point of the one whose neighbours (within
         SPOT_RADIUS_M, SPOT_MIN_VIEWS at least) match most surely: their least probable judged word is
         highest there."""
-        from flightapp.verifier import mean_verdict
-
         if not self._judged or not self._records:
             return None
-        points = np.array([(n, e) for n, e, _ in self._records])
+        points = np.array([(n, e) for n, e, _, _ in self._records])
         best, best_p = None, 0.0
-        for n, e, v in self._records:
+        for n, e, _, v in self._records:
             if not v.matches(self._threshold):
                 continue
             near = np.flatnonzero(np.hypot(points[:, 0] - n, points[:, 1] - e) <= self.SPOT_RADIUS_M)
             if len(near) < self.SPOT_MIN_VIEWS:
                 continue
-            mean = mean_verdict([self._records[j][2] for j in near])
+            mean = self._mean_verdict(near.tolist())
             p = min(q for q in (mean.something, mean.category, mean.colour) if q is not None)
             if mean.matches(self._threshold) and p > best_p:
                 best, best_p = (n, e), p

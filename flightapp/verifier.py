@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 from collections.abc import Collection
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -181,7 +182,8 @@ class AttributeHead(nn.Module):
 
 @dataclass(frozen=True)
 class Verdict:
-    """What the verifier says of one view, for the named words (probabilities)."""
+    """What the verifier says of one view, or of several views' average read, for the named words
+    (probabilities)."""
 
     something: float  # 1 - P(none)
     category: float | None  # P(named category); None when the verifier does not know the word
@@ -193,13 +195,24 @@ class Verdict:
                                             for p in (self.category, self.colour))
 
 
-def mean_verdict(views: list[Verdict]) -> Verdict:
-    """The average of several views' verdicts on the same words (a word judged in one is judged in all)."""
-    def mean(ps: list[float | None]) -> float | None:
-        return None if ps[0] is None else float(np.mean(ps))
+@dataclass(frozen=True)
+class Reading:
+    """What the verifier reads in one view, before any word is judged: its class probabilities and, when the
+    attribute head ran, the ATTRIBUTES."""
 
-    return Verdict(float(np.mean([v.something for v in views])), mean([v.category for v in views]),
-                   mean([v.colour for v in views]))
+    category: np.ndarray  # (len(categories),) float64
+    colour: np.ndarray  # (len(colours),) float64
+    attributes: np.ndarray | None  # (len(ATTRIBUTES),) float64; None: the head did not run
+
+
+def mean_reading(readings: list[Reading]) -> Reading:
+    """The average of several views' reads of one place (the head ran for all of them or for none). Averaged
+    before judging, a colour or size read off by a few views' noise still lands near the true one: judged
+    view by view and then averaged, a silver boat read 0.28 on average, below the bar, for 100 answers
+    (docs/experiments.md, session 37)."""
+    attrs = None if readings[0].attributes is None else np.mean([r.attributes for r in readings], axis=0)
+    return Reading(np.mean([r.category for r in readings], axis=0), np.mean([r.colour for r in readings], axis=0),
+                   attrs)
 
 
 def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:
@@ -245,56 +258,59 @@ def size_probability(log_size: np.ndarray, named_size_m: tuple[float, float, flo
     return _last_candidate_share(log_size[:2], ref, SIZE_SIGMA_LOG)
 
 
-def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
-             category: str) -> list[Verdict]:
-    """The verifier's answer for each view about one (colour, category) pair."""
-    alt = torch.from_numpy(np.asarray(altitude_m, np.float32))
-    with torch.inference_mode():
-        views = metric_view(torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float(), alt)
-    return metric_verdicts(model, views, alt, colour, category)
+@lru_cache(maxsize=8)
+def _taught_looks(config: VerifierConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The taught colours' RGB and the taught kinds' lexicon sizes: what an unlearnt word competes with."""
+    from flightapp.freqnav.size_lexicon import SIZES_M
+
+    rgb = np.array([rgb for _, *rgb in config.taught_colours], np.float64).reshape(-1, 3)
+    sizes = np.array([SIZES_M[w] for w in config.category_words if w in SIZES_M]).reshape(-1, 3)
+    return rgb, sizes
 
 
-def metric_verdicts(model: Verifier, views: torch.Tensor, altitude_m: torch.Tensor, colour: str,
-                    category: str) -> list[Verdict]:
-    """``verdicts`` of (B, 3, VIEW_PX, VIEW_PX) metric views."""
+def judge(config: VerifierConfig, reading: Reading, colour: str, category: str) -> Verdict:
+    """The verdict of one reading (a view's, or several views' ``mean_reading``) on the named words."""
     from flightapp.freqnav.lexicon import LEXICON_RGB
     from flightapp.freqnav.size_lexicon import SIZES_M
 
-    cfg = model.config
-    with torch.inference_mode():
-        # words the classifier learnt are judged by it alone: the head is not run for them
-        cat_logits, col_logits, attrs = model.read_metric(views, altitude_m,
-                                                          attributes=not knows_words(cfg, colour, category))
-    p_cat = cat_logits.softmax(-1).numpy()
-    p_col = col_logits.softmax(-1).numpy()
-    a = None if attrs is None else attrs.numpy()
-    learnt_colour = colour in cfg.colour_words
-    n_words = len(cfg.category_words)
-    if a is not None:  # the candidates an unlearnt word competes with
-        taught_rgb = np.array([rgb for _, *rgb in cfg.taught_colours], np.float64).reshape(-1, 3)
-        taught_sizes = np.array([SIZES_M[w] for w in cfg.category_words if w in SIZES_M]).reshape(-1, 3)
-
-    def category_p(i: int) -> float | None:
-        if category in cfg.category_words:
-            j = cfg.categories.index(category)
-            if learnt_colour or not colour:
-                return float(p_cat[i, j])
+    p_cat, a = reading.category, reading.attributes
+    learnt_colour = colour in config.colour_words
+    cat: float | None = None
+    if category in config.category_words:
+        cat = float(p_cat[config.categories.index(category)])
+        if colour and not learnt_colour:
             # an object in an unlearnt colour reads OTHER (that class spans every untaught look), so its
             # kind is read among the taught kinds
-            return float(p_cat[i, j] / p_cat[i, :n_words].sum())
-        if a is not None and category in SIZES_M:
-            return size_probability(a[i, 3:], SIZES_M[category], taught_sizes)
-        return None  # not named, or never learnt and not judgeable
+            cat /= float(p_cat[:len(config.category_words)].sum())
+    elif a is not None and category in SIZES_M:
+        cat = size_probability(a[3:], SIZES_M[category], _taught_looks(config)[1])
+    col: float | None = None
+    if learnt_colour:
+        col = float(reading.colour[config.colours.index(colour)])
+    elif a is not None and colour in LEXICON_RGB:
+        col = colour_probability(255.0 * a[:3], 255.0 * np.asarray(LEXICON_RGB[colour]), _taught_looks(config)[0])
+    return Verdict(1.0 - float(p_cat[config.categories.index(NONE)]), cat, col)
 
-    def colour_p(i: int) -> float | None:
-        if learnt_colour:
-            return float(p_col[i, cfg.colours.index(colour)])
-        if a is not None and colour in LEXICON_RGB:
-            return colour_probability(255.0 * a[i, :3], 255.0 * np.asarray(LEXICON_RGB[colour]), taught_rgb)
-        return None
 
-    none = cfg.categories.index(NONE)
-    return [Verdict(1.0 - float(p_cat[i, none]), category_p(i), colour_p(i)) for i in range(len(views))]
+def read_views(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
+               category: str) -> list[Reading]:
+    """The verifier's reading of each uint8 (B, 224, 224, 3) level down view; the attribute head runs only
+    when a named word is not one the classifier learnt."""
+    alt = torch.from_numpy(np.asarray(altitude_m, np.float32))
+    with torch.inference_mode():
+        views = metric_view(torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float(), alt)
+        cat_logits, col_logits, attrs = model.read_metric(
+            views, alt, attributes=not knows_words(model.config, colour, category))
+    p_cat = cat_logits.softmax(-1).double().numpy()
+    p_col = col_logits.softmax(-1).double().numpy()
+    a = None if attrs is None else attrs.double().numpy()
+    return [Reading(p_cat[i], p_col[i], None if a is None else a[i]) for i in range(len(images))]
+
+
+def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
+             category: str) -> list[Verdict]:
+    """The verifier's answer for each view about one (colour, category) pair."""
+    return [judge(model.config, r, colour, category) for r in read_views(model, images, altitude_m, colour, category)]
 
 
 class VerifierError(ValueError):

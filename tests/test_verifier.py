@@ -11,8 +11,9 @@ import torch
 from flightapp.freqnav.lexicon import LEXICON_RGB
 from flightapp.freqnav.size_lexicon import SIZES_M
 from flightapp.verifier import (DEFAULT_THRESHOLD, GROUND_M_PER_PX, NONE, VIEW_PX, Verifier, VerifierConfig,
-                                VerifierError, colour_probability, judges_words, knows_words, load_verifier,
-                                metric_view, save_verifier, size_probability, verdicts)
+                                Reading, VerifierError, colour_probability, judge, judges_words, knows_words,
+                                load_verifier, mean_reading, metric_view, save_verifier, size_probability,
+                                verdicts)
 from flightapp.verifier_train import fit_attribute_head, render_views, score, train_verifier
 from sim.world import ALL_COLOURS
 from sim.camera import FOCAL_PX, IMAGE_SIZE
@@ -99,6 +100,35 @@ def test_an_unlearnt_kind_is_read_against_the_size_lexicon_and_the_taught_kinds(
     for kind in ("car", "van", "truck", "bus"):
         assert size_probability(np.log(SIZES_M[kind]), boat, taught) < DEFAULT_THRESHOLD
     assert size_probability(np.log([1.8, 0.6, 1.1]), SIZES_M["bicycle"], taught) > 0.99
+
+
+def _reading(config: VerifierConfig, category: str, colour: str, rgb: tuple[float, float, float],
+             size_m: tuple[float, float, float]) -> Reading:
+    """A confident read of one object (what the classifier and the head would say of it)."""
+    p_cat = np.full(len(config.categories), 0.02)
+    p_cat[config.categories.index(category)] = 1.0
+    p_col = np.full(len(config.colours), 0.02)
+    p_col[config.colours.index(colour)] = 1.0
+    return Reading(p_cat / p_cat.sum(), p_col / p_col.sum(), np.r_[np.asarray(rgb) / 255.0, np.log(size_m)])
+
+
+def test_several_views_are_judged_by_their_reads_averaged() -> None:
+    cfg = VerifierConfig(taught_colours=tuple((n, *ALL_COLOURS[n]) for n in ("white", "grey", "beige", "red")))
+    silver = 255 * np.asarray(LEXICON_RGB["silver"])  # (192, 192, 192)
+    # two views of one silver truck whose colour reads come out 45 RGB units too bright and too dark: each
+    # alone is nearer white or grey than CSS silver, their average is silver itself
+    views = [_reading(cfg, "truck", "other", tuple(silver + d), SIZES_M["truck"]) for d in (45.0, -45.0)]
+    alone = [judge(cfg, r, "silver", "truck").colour for r in views]
+    assert all(p is not None and p < DEFAULT_THRESHOLD for p in alone)
+    both = judge(cfg, mean_reading(views), "silver", "truck")
+    assert both.colour is not None and both.colour > 0.5 and both.matches(DEFAULT_THRESHOLD)
+    # learnt words: the averaged read's probabilities are the views' averaged probabilities, as before
+    learnt = [_reading(cfg, c, k, (200, 30, 35), SIZES_M["truck"]) for c, k in (("truck", "red"), ("car", "red"))]
+    mean = judge(cfg, mean_reading(learnt), "red", "truck")
+    singles = [judge(cfg, r, "red", "truck") for r in learnt]
+    assert mean.category == pytest.approx(np.mean([v.category for v in singles]), abs=1e-12)
+    assert mean.colour == pytest.approx(np.mean([v.colour for v in singles]), abs=1e-12)
+    assert mean.something == pytest.approx(np.mean([v.something for v in singles]), abs=1e-12)
 
 
 def test_with_an_attribute_head_lexicon_words_are_judged_and_others_still_not() -> None:
