@@ -56,6 +56,10 @@ class LandingCheck(Protocol):
         to after refused stops; None: nowhere yet, or the check leaves where to fly to the policy."""
         ...
 
+    def explain(self, north_m: float, east_m: float) -> str:
+        """What the check has seen at this ground point, in a few words for the flight log's refusal event."""
+        ...
+
 
 class ColourLandingCheck:
     """The colour baseline's detector and candidate map (not its flying) as a landing check."""
@@ -80,6 +84,12 @@ class ColourLandingCheck:
     def confirms(self, north_m: float, east_m: float) -> bool:
         return is_confirmed_at(self._confirmed, north_m, east_m)
 
+    def explain(self, north_m: float, east_m: float) -> str:
+        if self._confirmed is None:
+            return "no object of the named colour and size confirmed yet"
+        d = math.hypot(self._confirmed[0] - north_m, self._confirmed[1] - east_m)
+        return f"the confirmed one is {d:.0f} m away (within {CONFIRM_RADIUS_M:.0f} m lands)"
+
     def confirmed_spot(self) -> tuple[float, float] | None:
         # freqnav-assisted hands FreqNav the baseline's confirmed object itself
         # (flightapp/assisted_policy.py); the colour check's rows are kept as they were measured
@@ -89,9 +99,9 @@ class ColourLandingCheck:
 class LearnedLandingCheck:
     """The learned verifier (flightapp/verifier.py) on every down view from a nearly level vehicle: a stop
     lands where the views taken within VIEW_RADIUS_M of it, their reads averaged, show an object of the
-    named colour and category. A word the verifier never learnt is judged by its attribute head (the read colour
-    and size against the colour and size lexicons); an instruction naming a word it can judge neither way
-    is not judged: every stop lands, as with no check."""
+    named colour and category. A word the verifier never learnt is judged by its attribute head (the read
+    colour and size against the colour and size lexicons); an instruction naming a word it can judge
+    neither way is not judged: every stop lands, as with no check."""
 
     name = "learned"
     VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
@@ -146,9 +156,24 @@ class LearnedLandingCheck:
     def confirms(self, north_m: float, east_m: float) -> bool:
         if not self._judged:
             return True
-        near = [j for j, (n, e, _, _) in enumerate(self._records)
-                if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
+        near = self._near(north_m, east_m)
         return bool(near) and self._mean_verdict(near).matches(self._threshold)
+
+    def explain(self, north_m: float, east_m: float) -> str:
+        near = self._near(north_m, east_m)
+        if not near:
+            lo, hi = self.ALTITUDE_RANGE_M
+            return (f"no down view within {self.VIEW_RADIUS_M:.0f} m read from {lo:.0f}-{hi:.0f} m up "
+                    f"at <= {self.MAX_SPEED_M_S:.0f} m/s")
+        v = self._mean_verdict(near)
+        words = [("an object", v.something), (self._words[1], v.category), (self._words[0], v.colour)]
+        read = ", ".join(f"{w} {p:.2f}" for w, p in words if p is not None)
+        return f"{len(near)} views within {self.VIEW_RADIUS_M:.0f} m read {read}; bar {self._threshold:.2f}"
+
+    def _near(self, north_m: float, east_m: float) -> list[int]:
+        """The records of the views taken within VIEW_RADIUS_M of this ground point."""
+        return [j for j, (n, e, _, _) in enumerate(self._records)
+                if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
 
     def confirmed_spot(self) -> tuple[float, float] | None:
         """Of the views that match on their own, the ground point of the one whose neighbours (within

@@ -335,10 +335,11 @@ class MissionRunner:
         if (self.sm.phase is not Phase.REACH or result is None
                 or result.stop_prob <= self.sm.config.stop_threshold):
             return result  # only a stop in REACH lands (mission/state_machine.py)
-        if self.landing_check.confirms(float(obs.position_ned[0]), float(obs.position_ned[1])):
+        north, east = float(obs.position_ned[0]), float(obs.position_ned[1])
+        if self.landing_check.confirms(north, east):
             return result
         self._event(f"stop p={result.stop_prob:.2f} refused: the {self.landing_check.name} landing check has "
-                    "not confirmed the target below")
+                    f"not confirmed the target below ({self.landing_check.explain(north, east)})")
         self._refusals += 1
         if self._refusals >= REFUSALS_BEFORE_HANDOVER:
             self._hand_over(self.landing_check.confirmed_spot())

@@ -211,8 +211,8 @@ def mean_reading(readings: list[Reading]) -> Reading:
     view by view and then averaged, a silver boat read 0.28 on average, below the bar, for 100 answers
     (docs/experiments.md, session 37)."""
     attrs = None if readings[0].attributes is None else np.mean([r.attributes for r in readings], axis=0)
-    return Reading(np.mean([r.category for r in readings], axis=0), np.mean([r.colour for r in readings], axis=0),
-                   attrs)
+    return Reading(np.mean([r.category for r in readings], axis=0),
+                   np.mean([r.colour for r in readings], axis=0), attrs)
 
 
 def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:
@@ -288,7 +288,8 @@ def judge(config: VerifierConfig, reading: Reading, colour: str, category: str) 
     if learnt_colour:
         col = float(reading.colour[config.colours.index(colour)])
     elif a is not None and colour in LEXICON_RGB:
-        col = colour_probability(255.0 * a[:3], 255.0 * np.asarray(LEXICON_RGB[colour]), _taught_looks(config)[0])
+        named = 255.0 * np.asarray(LEXICON_RGB[colour])
+        col = colour_probability(255.0 * a[:3], named, _taught_looks(config)[0])
     return Verdict(1.0 - float(p_cat[config.categories.index(NONE)]), cat, col)
 
 
@@ -310,7 +311,8 @@ def read_views(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colo
 def verdicts(model: Verifier, images: np.ndarray, altitude_m: np.ndarray, colour: str,
              category: str) -> list[Verdict]:
     """The verifier's answer for each view about one (colour, category) pair."""
-    return [judge(model.config, r, colour, category) for r in read_views(model, images, altitude_m, colour, category)]
+    readings = read_views(model, images, altitude_m, colour, category)
+    return [judge(model.config, r, colour, category) for r in readings]
 
 
 class VerifierError(ValueError):

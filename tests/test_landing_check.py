@@ -105,6 +105,13 @@ def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_tru
     assert unchecked.landed and unchecked.policy_stopped
     refused, events = _fly_to((car.north, car.east), check, tmp_path)
     assert not refused.landed and f"refused: the {check} landing check has not confirmed the target" in events
+    # the refusal says what the check saw there
+    if check == "learned":
+        assert "views within 4 m read an object " in events
+        assert ", truck 0." in events and "; bar 0.30)" in events
+    else:
+        assert any(w in events for w in ("no object of the named colour and size confirmed yet",
+                                         "confirmed one is"))
     landed, events = _fly_to((truck.north, truck.east), check, tmp_path)
     assert landed.landed and landed.policy_stopped and "refused" not in events
     end = landed.final_position_ned
@@ -165,6 +172,7 @@ def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_l
     assert check is not None
     assert check.reset("land on the red truck") is None
     assert not check.confirms(0.0, 0.0)  # nothing seen there yet
+    assert check.explain(0.0, 0.0).startswith("no down view within 4 m")
     assert check.reset("land on the silver truck") is None  # the attribute head reads silver
     # without it, silver is a word the check cannot judge: it lets the policy decide, and says so in the
     # flight log

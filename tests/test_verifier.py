@@ -113,7 +113,8 @@ def _reading(config: VerifierConfig, category: str, colour: str, rgb: tuple[floa
 
 
 def test_several_views_are_judged_by_their_reads_averaged() -> None:
-    cfg = VerifierConfig(taught_colours=tuple((n, *ALL_COLOURS[n]) for n in ("white", "grey", "beige", "red")))
+    taught = ("white", "grey", "beige", "red")
+    cfg = VerifierConfig(taught_colours=tuple((n, *ALL_COLOURS[n]) for n in taught))
     silver = 255 * np.asarray(LEXICON_RGB["silver"])  # (192, 192, 192)
     # two views of one silver truck whose colour reads come out 45 RGB units too bright and too dark: each
     # alone is nearer white or grey than CSS silver, their average is silver itself
@@ -123,7 +124,7 @@ def test_several_views_are_judged_by_their_reads_averaged() -> None:
     both = judge(cfg, mean_reading(views), "silver", "truck")
     assert both.colour is not None and both.colour > 0.5 and both.matches(DEFAULT_THRESHOLD)
     # learnt words: the averaged read's probabilities are the views' averaged probabilities, as before
-    learnt = [_reading(cfg, c, k, (200, 30, 35), SIZES_M["truck"]) for c, k in (("truck", "red"), ("car", "red"))]
+    learnt = [_reading(cfg, c, "red", (200, 30, 35), SIZES_M["truck"]) for c in ("truck", "car")]
     mean = judge(cfg, mean_reading(learnt), "red", "truck")
     singles = [judge(cfg, r, "red", "truck") for r in learnt]
     assert mean.category == pytest.approx(np.mean([v.category for v in singles]), abs=1e-12)
