@@ -2,8 +2,9 @@
 
 Reads a mission log (finalised, or salvaged up to where a killed run left it) and reports the
 outcome, distance/landing error, path, duration, altitude/speed/battery, the phase timeline with
-its reasons, envelope interventions, operator takeovers, policy latency and deadline misses, and
-per-topic rates with their largest gaps. ``--plot OUT.png`` draws a Flight-Review-style figure
+its reasons, envelope interventions, operator takeovers, the landing check's refused stops (with
+what it saw there) and handovers, policy latency and deadline misses, and per-topic rates with their
+largest gaps. ``--plot OUT.png`` draws a Flight-Review-style figure
 (flightapp.review_plot); ``--json`` prints the summary as one JSON object.
 
 The outcome comes from ``/mission/outcome`` when the log has it; otherwise (a truncated log) it
@@ -353,6 +354,10 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
         if lvl in ("WARN", "ERROR", "FATAL")
     ]
 
+    # the runner's landing-check events (flightapp/runner.py): refused stops, handovers, words not judged
+    check_events = [{"t_s": round(t - start_t, 2), "text": txt} for t, _, txt in data.events
+                    if "landing check" in txt]
+
     note = None
     if not data.finalised:
         note = (
@@ -406,6 +411,11 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
         "latency": latency,
         "banks": banks,
         "warnings": {"count": len(warnings), "first": warnings[:FIRST_N]},
+        "landing_check": {
+            "refused": sum(" refused: " in e["text"] for e in check_events),
+            "handovers": sum("moves there" in e["text"] for e in check_events),
+            "first": check_events[:FIRST_N],
+        },
         "topics": topics,
     }
 
@@ -466,6 +476,12 @@ def format_summary(s: dict[str, Any]) -> str:
     lines.append(f"  operator  {len(s['takeovers'])} takeover(s)")
     for e in s["takeovers"]:
         lines.append(f"    {e['t_s']:7.1f} s  {e.get('event')}: {e.get('reason')}")
+    check = s["landing_check"]
+    if check["first"]:
+        lines.append(f"  landing   {check['refused']} stop(s) refused by the landing check, "
+                     f"{check['handovers']} handover(s)")
+        for e in check["first"]:
+            lines.append(f"    {e['t_s']:7.1f} s  {e['text']}")
     lines.append("  phases")
     for p in s["phases"]:
         lines.append(f"    {_fmt(p['t_s'], ' s'):>9}  {p['from']:>9} -> {p['to']:<9} {p['reason']}")

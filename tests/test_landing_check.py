@@ -180,3 +180,17 @@ def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_l
     note = plain.reset("land on the silver truck")
     assert note is not None and "'silver truck'" in note and "unchecked" in note
     assert plain.confirms(0.0, 0.0)
+
+
+def test_the_flight_review_lists_the_refused_stops_and_what_the_check_saw(tmp_path: Path) -> None:
+    from flightapp.review import format_summary, summarise
+
+    car = next(o for o in default_scenario().world().objects if o.category == "car" and o.colour == "red")
+    result, events = _fly_to((car.north, car.east), "learned", tmp_path, max_steps=70)
+    (log,) = tmp_path.glob("*.mcap")
+    check = summarise(log)["landing_check"]
+    assert not result.landed and check["refused"] == events.count(" refused: ") >= 1
+    assert check["handovers"] == 0  # the truck was never under the vehicle: no spot to send it to
+    text = format_summary(summarise(log))
+    assert f"{check['refused']} stop(s) refused by the landing check" in text
+    assert "views within 4 m read an object" in text
