@@ -119,8 +119,7 @@ class LearnedLandingCheck:
         self._threshold = DEFAULT_THRESHOLD
         self._words: tuple[str, str] = ("", "")
         self._judged = True
-        # (north, east) of each view, what the verifier read there, and that read's own verdict
-        self._records: list[tuple[float, float, Reading, Verdict]] = []
+        self._records: list[tuple[float, float, Reading]] = []  # (north, east) of each view, what it read
 
     def reset(self, instruction: str) -> str | None:
         from flightapp.verifier import judges_words
@@ -137,15 +136,14 @@ class LearnedLandingCheck:
                 "so the policy's stops land unchecked")
 
     def observe(self, obs: Observation) -> None:
-        from flightapp.verifier import judge, read_views
+        from flightapp.verifier import read_views
 
         lo, hi = self.ALTITUDE_RANGE_M
         speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
         if not (self._judged and lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
             return
         r = read_views(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
-        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), r,
-                              judge(self._model.config, r, *self._words)))
+        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), r))
 
     def _mean_verdict(self, indices: Sequence[int]) -> Verdict:
         """The verdict of these views' reads averaged (flightapp/verifier.py mean_reading)."""
@@ -172,19 +170,21 @@ class LearnedLandingCheck:
 
     def _near(self, north_m: float, east_m: float) -> list[int]:
         """The records of the views taken within VIEW_RADIUS_M of this ground point."""
-        return [j for j, (n, e, _, _) in enumerate(self._records)
+        return [j for j, (n, e, _) in enumerate(self._records)
                 if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
 
     def confirmed_spot(self) -> tuple[float, float] | None:
         """Of the views that match on their own, the ground point of the one whose neighbours (within
         SPOT_RADIUS_M, SPOT_MIN_VIEWS at least) match most surely: their least probable judged word is
         highest there."""
+        from flightapp.verifier import judge
+
         if not self._judged or not self._records:
             return None
-        points = np.array([(n, e) for n, e, _, _ in self._records])
+        points = np.array([(n, e) for n, e, _ in self._records])
         best, best_p = None, 0.0
-        for n, e, _, v in self._records:
-            if not v.matches(self._threshold):
+        for n, e, r in self._records:
+            if not judge(self._model.config, r, *self._words).matches(self._threshold):
                 continue
             near = np.flatnonzero(np.hypot(points[:, 0] - n, points[:, 1] - e) <= self.SPOT_RADIUS_M)
             if len(near) < self.SPOT_MIN_VIEWS:

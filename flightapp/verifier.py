@@ -126,16 +126,13 @@ class Verifier(nn.Module):
 
     def forward_metric(self, views: torch.Tensor, altitude_m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 3, VIEW_PX, VIEW_PX) metric views (0..255) -> (category, colour) logits."""
-        h = self.features(views, altitude_m)[:, :self.config.hidden]
+        h = self.stem_and_features(views, altitude_m)[1][:, :self.config.hidden]
         return self.category_head(h), self.colour_head(h)
-
-    def features(self, views: torch.Tensor, altitude_m: torch.Tensor) -> torch.Tensor:
-        """(B, hidden + 2 C + 1): the trunk's features, then the pooled stem and the altitude."""
-        return self.stem_and_features(views, altitude_m)[1]
 
     def stem_and_features(self, views: torch.Tensor, altitude_m: torch.Tensor
                           ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The stem's (B, C, 8, 8) map and ``features``."""
+        """The stem's (B, C, 8, 8) map and the (B, hidden + 2 C + 1) features: the trunk's, then the pooled
+        stem and the altitude."""
         x = (views / 255.0 - self.mean) / self.std
         f = self.stem(torch.cat([x, self.coords.expand(len(x), -1, -1, -1)], dim=1))
         # the top of a 3 m bus is nearer the camera than the ground is: the altitude sets how much bigger

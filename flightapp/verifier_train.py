@@ -270,7 +270,7 @@ def train_verifier(train: VerifierViews, test: VerifierViews, steps: int, batch:
 
 
 def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # type: ignore[no-untyped-def]
-                       progress: bool = False):
+                       progress: bool = False, lr: float = 1e-3):
     """A copy of ``model`` (frozen) with an attribute head fitted to ``train``'s object views."""
     import torch
     from tqdm import tqdm
@@ -307,8 +307,8 @@ def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # ty
     head.feature_std.copy_(cache[0][1].std(0) + 1e-4)
     y = torch.from_numpy(train.attributes[obj])
     weight = torch.tensor([1.0, 1.0, 1.0, 0.5, 0.5, 0.5])  # a colour is checked more finely than a size
-    opt = torch.optim.AdamW(head.parameters(), 1e-3, weight_decay=0.01)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, 1e-3, total_steps=max(steps, 20))
+    opt = torch.optim.AdamW(head.parameters(), lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max(steps, 20))
     gen = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="attributes", unit="step", file=sys.stderr, disable=not progress):
         f, z, x = cache[step % len(cache)]
@@ -370,7 +370,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--attributes-for", metavar="DIR",
                    help="fit only the attribute head, on DIR's frozen verifier (held out: unseen-object)")
     p.add_argument("--steps", type=int, default=5000)
-    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--batch-size", type=int, default=64,
+                   help="the classifier's (the attribute head fits batches of 256)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
@@ -416,7 +417,7 @@ def _fit_attributes(a, splits: tuple[str, ...], rng: np.random.Generator,  # typ
     test = render_views(("unseen-object",), TEST_SEED_BASE, a.test_worlds, rng, False, progress=True)
     print(f"rendered {len(train.views)} training and {len(test.views)} unseen-object views "
           f"in {time.perf_counter() - t0:.0f} s")
-    model = fit_attribute_head(base, train, a.steps, a.seed, progress=True)
+    model = fit_attribute_head(base, train, a.steps, a.seed, progress=True, lr=a.lr)
     for line in attribute_report(model, test):
         print("held out: " + line)
     save_verifier(model, Path(a.out), {"attributes_for": str(a.attributes_for), "splits": " ".join(splits),
