@@ -38,6 +38,9 @@ CONFIRM_RADIUS_M = 8.0  # a stop this far from the confirmed object is refused (
 
 class LandingCheck(Protocol):
     name: str
+    # Whether the runner may move the policy's prior after refused stops: to confirmed_spot(), or while
+    # there is none, to where the policy also sees the target away from the refused spots.
+    redirects: bool
 
     def reset(self, instruction: str) -> str | None:
         """Start a mission; a line for the flight log if the check will not judge this instruction."""
@@ -65,6 +68,9 @@ class ColourLandingCheck:
     """The colour baseline's detector and candidate map (not its flying) as a landing check."""
 
     name = "colour"
+    # freqnav-assisted hands FreqNav the baseline's confirmed object itself (flightapp/assisted_policy.py);
+    # this check leaves where to fly to the policy, so its rows stay as they were measured
+    redirects = False
 
     def __init__(self) -> None:
         self._baseline = ColourBaselinePolicy()
@@ -91,9 +97,7 @@ class ColourLandingCheck:
         return f"the confirmed one is {d:.0f} m away (within {CONFIRM_RADIUS_M:.0f} m lands)"
 
     def confirmed_spot(self) -> tuple[float, float] | None:
-        # freqnav-assisted hands FreqNav the baseline's confirmed object itself
-        # (flightapp/assisted_policy.py); the colour check's rows are kept as they were measured
-        return None
+        return None  # not redirects
 
 
 class LearnedLandingCheck:
@@ -104,6 +108,7 @@ class LearnedLandingCheck:
     neither way is not judged: every stop lands, as with no check."""
 
     name = "learned"
+    redirects = True
     VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
     ALTITUDE_RANGE_M = (6.0, 30.0)  # as it was taught (flightapp/verifier_train.py)
     MAX_SPEED_M_S = 6.0  # the airframe leans ~1 deg per m/s (taught up to 4 deg; a few more move the view ~1 m)

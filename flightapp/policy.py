@@ -57,6 +57,12 @@ class PolicyResult:
     heatmap: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
     sighting: Sighting | None = None  # where the policy sees the named object on the ground (a search may follow it)
+    # every place it sees it, surest first (a stop the landing check keeps refusing sends the app to another)
+    sightings: tuple[Sighting, ...] = ()
+
+    def places_seen(self) -> tuple[Sighting, ...]:
+        """The sightings, surest first; the one sighting for a policy that gives no list."""
+        return self.sightings or (() if self.sighting is None else (self.sighting,))
 
     def for_state_machine(self) -> PolicyOutput:
         return PolicyOutput(self.waypoint, float(self.stop_prob), bool(self.grounded), self.confidence)

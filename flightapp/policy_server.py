@@ -35,6 +35,7 @@ from flightapp.errors import UserError
 from flightapp.net import is_loopback
 from flightapp.policy import Observation, PolicyResult
 from mission.action import DEFAULT_ACTION_SPEC
+from mission.leads import Sighting
 from mission.spec import DirectionPrior
 
 log = logging.getLogger("flightapp.serve")
@@ -366,7 +367,12 @@ def _result_fields(res: PolicyResult, want_heatmap: bool) -> dict[str, Any]:
             "grounded": bool(res.grounded), "confidence": None if res.confidence is None else float(res.confidence),
             "bank": None if res.bank is None else int(res.bank), "info": _jsonable(res.info),
             "heatmap": wire.array_field(res.heatmap) if want_heatmap and res.heatmap is not None else None,
-            **({} if s is None else {"sighting": [float(s.north_m), float(s.east_m), float(s.prob), s.view]})}
+            **({} if s is None else {"sighting": _sighting_field(s)}),
+            **({"sightings": [_sighting_field(x) for x in res.sightings]} if res.sightings else {})}
+
+
+def _sighting_field(s: Sighting) -> list[Any]:
+    return [float(s.north_m), float(s.east_m), float(s.prob), s.view]
 
 
 # -- CLI ------------------------------------------------------------------------------------------

@@ -213,8 +213,12 @@ class RemotePolicy:
                             bool(reply["grounded"]), confidence=reply["confidence"], bank=reply["bank"],
                             heatmap=None if heat is None else wire.array_from_field(heat),
                             info={**reply["info"], "remote": remote},
-                            sighting=None if seen is None else Sighting(float(seen[0]), float(seen[1]),
-                                                                        float(seen[2]), str(seen[3])))
+                            sighting=None if seen is None else _sighting(seen),
+                            sightings=tuple(_sighting(x) for x in reply.get("sightings", ())))
+
+
+def _sighting(v: list[Any]) -> Sighting:
+    return Sighting(float(v[0]), float(v[1]), float(v[2]), str(v[3]))
 
 
 def _close(a: Any, b: Any) -> bool:

@@ -25,7 +25,7 @@ from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from flightapp.policy import Observation, Policy, PolicyResult, PolicyUnavailable
 from flightapp.vehicle import Telemetry, Vehicle, VehicleError
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
-from mission.leads import LeadTracker
+from mission.leads import LEAD_CONFIRM, LeadTracker
 from mission.search import SearchPlan, parse_compass
 from mission.spec import MissionSpec, RoughTarget, direction_prior, wrap_pi
 from mission.state_machine import (
@@ -43,9 +43,15 @@ if TYPE_CHECKING:
     from flightapp.landing_check import LandingCheck
 
 # FreqNav refused over the wrong object lingers there (docs/experiments.md, session 34); after this many
-# refused stops the prior's area moves to where the landing check has confirmed the target, if anywhere
-# (a HANDOVER_RADIUS_M area, as freqnav-assisted hands over to the baseline's confirmed object).
+# refused stops the prior's area moves to where the landing check has confirmed the target (a
+# HANDOVER_RADIUS_M area, as freqnav-assisted hands over to the baseline's confirmed object) or, while it
+# has confirmed nothing, to where FreqNav's target mask sees the named object away from the refused spots
+# (a lead, mission/leads.py; docs/experiments.md, session 38).
 REFUSALS_BEFORE_HANDOVER = 3
+# Hovering over the refused object, FreqNav looks at it: another place enters its view now and then, rarely
+# twice in a row (unseen-map episode 49: three sightings 8-15 m from the target in 40 answers), so one is
+# enough to follow there (a search asks for mission/leads.py LEAD_CONFIRM).
+STUCK_LEAD_CONFIRM = 1
 
 # Modes the autopilot may show as a consequence of each app command (PX4 goes TAKEOFF -> HOLD by
 # itself, LAND -> disarmed/READY, RTL -> LAND ...). Any other change while airborne is the pilot.
@@ -188,7 +194,8 @@ class MissionRunner:
         self._pending: asyncio.Future | None = None
         self._last_result: PolicyResult | None = None
         self._search: SearchPlan | None = None
-        self._leads = LeadTracker()  # used only while a search pattern stands in for the prior
+        # used while a search pattern stands in for the prior, and after refused stops with no confirmed spot
+        self._leads = LeadTracker()
         self.landing_check = landing_check  # vetoes stops on unconfirmed objects (flightapp/landing_check.py)
         self._refusals = 0
         self._handover: tuple[float, float] | None = None  # the check's confirmed spot, after refused stops
@@ -274,14 +281,15 @@ class MissionRunner:
             t_ns = self._t_ns()
             self.log.image("/camera/front", encode_jpeg(frames.front), "camera_front", t_ns)
             self.log.image("/camera/down", encode_jpeg(frames.down), "camera_down", t_ns)
+            lead = self._leads.lead
             self._log_json("/observation", {
                 "step": obs.step, "capture_time_s": obs.capture_time_s, "instruction": obs.instruction,
                 "prior": None if prior is None else {"eta_rad": prior.eta_rad, "label": prior.label,
                                                       "distance_m": prior.distance_m},
                 **({} if self._search is None else {"search_point": self._search.points[0],
-                                                     "search_points_visited": self._search.visited,
-                                                     "lead": None if self._leads.lead is None else
-                                                     [self._leads.lead.north_m, self._leads.lead.east_m]}),
+                                                     "search_points_visited": self._search.visited}),
+                **({} if self._search is None and lead is None else {
+                    "lead": None if lead is None else [lead.north_m, lead.east_m]}),
                 "position_ned": obs.position_ned, "velocity_ned": obs.velocity_ned, "yaw_rad": obs.yaw_rad,
                 "altitude_m": obs.altitude_m, "state": obs.state_vector(),
             }, t_ns)
@@ -291,12 +299,15 @@ class MissionRunner:
     def _rough_target(self, north: float, east: float, yaw: float) -> RoughTarget | None:
         """The operator's rough target; for a policy that needs a prior at every step (FreqNav) and
         an operator who gave no area, the current point of a search pattern (mission/search.py); once
-        the landing check has refused stops and confirmed the target elsewhere, an area there."""
+        the landing check has refused stops, an area where it confirmed the target elsewhere or, failing
+        that, where the policy sees the named object away from the refused spots (a lead)."""
         if self._handover is not None:
             from flightapp.assisted_policy import HANDOVER_RADIUS_M
 
             north_m, east_m = self._handover
             return RoughTarget(north_m=north_m, east_m=east_m, radius_m=HANDOVER_RADIUS_M)
+        if self._redirecting and (lead := self._leads.area()) is not None:
+            return lead
         rough = self.spec.rough_target
         if (rough is not None and rough.has_position) or not getattr(self.policy, "needs_prior", False):
             return rough
@@ -318,13 +329,23 @@ class MissionRunner:
                         f"{target.east_m:.0f}) m")
         return target
 
+    @property
+    def _redirecting(self) -> bool:
+        """The landing check has refused enough stops for the policy's prior to be moved (flightapp/
+        landing_check.py LandingCheck.redirects)."""
+        return (self.landing_check is not None and self.landing_check.redirects
+                and self._refusals >= REFUSALS_BEFORE_HANDOVER)
+
     def _follow_sightings(self, obs: Observation, result: PolicyResult | None) -> None:
         """During a search, a target the policy keeps seeing outside the pattern's area becomes the
-        prior's area until it is landed on or dropped (mission/leads.py)."""
-        if self._search is None:
+        prior's area until it is landed on or dropped (mission/leads.py); so does, once the landing check
+        has refused its stops and confirmed nothing, a place it sees (once) away from the refused spots."""
+        stuck = self._redirecting and self._handover is None
+        if self._search is None and not stuck:
             return
-        sighting = None if result is None else result.sighting
-        text = self._leads.update(sighting, float(obs.position_ned[0]), float(obs.position_ned[1]))
+        seen = () if result is None else result.places_seen()
+        text = self._leads.update(seen, float(obs.position_ned[0]), float(obs.position_ned[1]),
+                                  confirm=STUCK_LEAD_CONFIRM if stuck else LEAD_CONFIRM)
         if text is not None:
             self._event(text)
 
@@ -341,7 +362,9 @@ class MissionRunner:
         self._event(f"stop p={result.stop_prob:.2f} refused: the {self.landing_check.name} landing check has "
                     f"not confirmed the target below ({self.landing_check.explain(north, east)})")
         self._refusals += 1
-        if self._refusals >= REFUSALS_BEFORE_HANDOVER:
+        if self.landing_check.redirects:
+            self._leads.refuse(north, east)
+        if self._redirecting:
             self._hand_over(self.landing_check.confirmed_spot())
         return replace(result, stop_prob=0.0)
 

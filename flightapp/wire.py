@@ -19,6 +19,7 @@ server -> client:
   result   {seq, capture_time_s, waypoint: [dx, dz, dyaw], stop_prob, grounded, confidence|None,
             bank|None, info: {...}, heatmap: {shape, data}|None,
             sighting?: [north_m, east_m, prob, view ("front"|"down")] (the target mask's ground fix),
+            sightings?: [sighting, ...] (every place the mask sees the target, surest first; at most 16),
             timing: {decode_s, queue_s, infer_s, encode_s, batch_size}}
   health_ok {status: "ok", model, clients, requests, uptime_s}
   error    {error: str, seq?: int, fatal: bool}     fatal: the server closes the connection
@@ -118,6 +119,10 @@ def _sighting(v: Any) -> bool:
             and v[3] in ("front", "down"))
 
 
+def _sightings(v: Any) -> bool:
+    return isinstance(v, list) and len(v) <= 16 and all(_sighting(x) for x in v)
+
+
 def _size(v: Any) -> bool:
     return isinstance(v, list) and len(v) == 2 and all(_int(x) and 0 < x <= 4096 for x in v)
 
@@ -135,7 +140,8 @@ SCHEMA: dict[str, dict[str, Any]] = {
     "reset_ok": {},
     "result": {"seq": _int, "capture_time_s": _finite, "waypoint": _vec3, "stop_prob": _finite,
                "grounded": _bool, "confidence": _opt(_finite), "bank": _opt(_int), "info": _dict,
-               "heatmap": _opt(_array), "timing": _dict, "sighting?": _sighting},
+               "heatmap": _opt(_array), "timing": _dict, "sighting?": _sighting,
+               "sightings?": _sightings},
     "health_ok": {"status": _text, "model": _text, "clients": _int, "requests": _int, "uptime_s": _finite},
     "error": {"error": lambda v: isinstance(v, str), "seq?": _int, "fatal": _bool},
 }

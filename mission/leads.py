@@ -8,11 +8,16 @@ onto the ground (a `Sighting`) and, once two sightings in a row agree, re-centre
 them: a lead. The prior then looks as it did in training, and the policy approaches, descends and
 stops by itself. A lead that stops being seen, or that the vehicle has hovered over without the
 policy stopping, is dropped and remembered, and the search pattern resumes where it was.
+
+The same tracker serves a policy stuck over an object the landing check keeps refusing (with an
+area given or not): the refused spots are remembered like dropped leads, and the surest place the
+mask sees the named object away from them becomes the lead (flightapp/runner.py).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from mission.spec import RoughTarget
@@ -25,7 +30,8 @@ LEAD_AREA_RADIUS_M = 40.0  # the prior's area radius, as in training
 LEAD_PATIENCE_STEPS = 8  # answers without a supporting sighting before the lead is dropped
 LEAD_OVERHEAD_M = 15.0
 LEAD_OVERHEAD_STEPS = 20  # answers this close to the lead without a stop: the policy does not want it
-REJECTED_M = 25.0  # sightings this close to a dropped lead are ignored
+REJECTED_M = 25.0  # sightings this close to a dropped lead or a refused stop are ignored
+MAX_SIGHTINGS = 4  # places per answer (flightapp/freqnav/sighting.py mask_sightings)
 NEAR_WEIGHT, FAR_WEIGHT = 0.6, 0.3  # how far a new sighting moves the lead: nadir fixes are sharper
 
 
@@ -62,12 +68,14 @@ class LeadTracker:
             return None
         return RoughTarget(north_m=self.lead.north_m, east_m=self.lead.east_m, radius_m=LEAD_AREA_RADIUS_M)
 
-    def update(self, sighting: Sighting | None, north_m: float, east_m: float) -> str | None:
-        """Take one answer's sighting (None: nothing seen) at the vehicle's position; returns an event
+    def update(self, sightings: Sequence[Sighting], north_m: float, east_m: float,
+               confirm: int = LEAD_CONFIRM) -> str | None:
+        """Take one answer's sightings (surest first; none: nothing seen) at the vehicle's position: the
+        first usable one counts, and ``confirm`` agreeing ones in a row start a lead. Returns an event
         text when a lead starts or is dropped."""
-        s = sighting if sighting is not None and self._usable(sighting, north_m, east_m) else None
+        s = next((x for x in sightings if self._usable(x, north_m, east_m)), None)
         if self.lead is None:
-            return self._confirm(s)
+            return self._confirm(s, confirm)
         lead = self.lead
         if s is not None and math.dist((s.north_m, s.east_m), (lead.north_m, lead.east_m)) < LEAD_GATE_M:
             w = NEAR_WEIGHT if s.view == "down" else FAR_WEIGHT
@@ -84,6 +92,10 @@ class LeadTracker:
             return self._drop(f"{lead.overhead} answers over it without a stop")
         return None
 
+    def refuse(self, north_m: float, east_m: float) -> None:
+        """A stop here was refused by the landing check: sightings near it are not followed any more."""
+        self.rejected.append((north_m, east_m))
+
     def _usable(self, s: Sighting, north_m: float, east_m: float) -> bool:
         if not (s.prob >= SIGHT_PROB and math.isfinite(s.north_m) and math.isfinite(s.east_m)):
             return False
@@ -91,7 +103,7 @@ class LeadTracker:
             return False
         return all(math.dist((s.north_m, s.east_m), (n, e)) >= REJECTED_M for n, e in self.rejected)
 
-    def _confirm(self, s: Sighting | None) -> str | None:
+    def _confirm(self, s: Sighting | None, confirm: int) -> str | None:
         c = self._candidate
         if s is None:
             self._candidate, self._agreeing = None, 0
@@ -102,7 +114,7 @@ class LeadTracker:
         else:
             self._agreeing = 1
         self._candidate = s
-        if self._agreeing < LEAD_CONFIRM:
+        if self._agreeing < confirm:
             return None
         self.lead = Lead(s.north_m, s.east_m)
         self._candidate, self._agreeing = None, 0

@@ -17,6 +17,7 @@ from flightapp.policy import Observation, PolicyResult
 from flightapp.runner import MissionResult, MissionRunner, RunnerConfig
 from flightapp.verifier import Verifier, load_verifier, save_verifier
 from mission.action import Waypoint
+from mission.leads import Sighting
 from mission.spec import MissionSpec, Timeouts
 from sim.scenario import default_scenario
 from sim.sitl import scenario_vehicle_kwargs
@@ -73,6 +74,25 @@ class PassThenStop(GoAndStop):
         if self.passed:
             return _steer(obs, self.goal, 12.0, stop=True)
         return _steer(obs, self.over, 20.0, stop=False)
+
+
+class SeesBoth(GoAndStop):
+    """Stops over ``goal`` but its target mask also sees ``also``, less surely; flies to the centre of the
+    prior's area and stops there once the runner gives it one (it is given none at first)."""
+
+    name = "sees-both"
+
+    def __init__(self, goal: tuple[float, float], also: tuple[float, float]) -> None:
+        super().__init__(goal)
+        self.seen = (Sighting(*goal, 0.9, "front"), Sighting(*also, 0.5, "front"))
+
+    def predict(self, obs: Observation) -> PolicyResult:
+        goal = self.goal
+        if obs.prior is not None and obs.prior.distance_m is not None:
+            a = obs.yaw_rad + obs.prior.eta_rad
+            goal = (obs.position_ned[0] + obs.prior.distance_m * math.cos(a),
+                    obs.position_ned[1] + obs.prior.distance_m * math.sin(a))
+        return replace(_steer(obs, goal, 12.0, stop=True), sightings=self.seen)
 
 
 def _fly_to(goal: tuple[float, float], check: str | LandingCheck, tmp_path: Path,
@@ -135,6 +155,26 @@ def test_after_refused_stops_the_learned_check_sends_the_policy_to_the_target_it
     policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
     result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
     assert not result.landed and "refused" in events and "moves there" not in events
+
+
+def test_after_refused_stops_with_nothing_confirmed_the_policy_is_sent_where_its_mask_also_sees_the_target(
+        tmp_path: Path) -> None:
+    world = default_scenario().world()
+    truck = world.target
+    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
+    assert truck is not None
+    policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
+    result, events = _fly_to((car.north, car.east), "learned", tmp_path, policy=policy, max_steps=170)
+    # the truck never passed under the vehicle: nothing confirmed, so the mask's other place is followed
+    assert "refused" in events and "landing check confirmed the target at" not in events
+    assert f"following a sighting of the target at ({truck.north:.0f}, {truck.east:.0f}) m" in events
+    assert result.landed and result.policy_stopped
+    end = result.final_position_ned
+    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 8.0
+    # the colour check does not redirect the policy: it stays over the car, refused
+    policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
+    result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
+    assert not result.landed and "refused" in events and "following a sighting" not in events
 
 
 def _without_attribute_head(tmp_path: Path) -> LearnedLandingCheck:

@@ -6,13 +6,15 @@ import math
 
 import numpy as np
 
-from flightapp.freqnav.sighting import mask_sighting
-from mission.leads import LEAD_OVERHEAD_STEPS, LEAD_PATIENCE_STEPS, SIGHT_PROB, LeadTracker, Sighting
+from flightapp.freqnav.sighting import mask_sighting, mask_sightings
+from mission.leads import (LEAD_OVERHEAD_STEPS, LEAD_PATIENCE_STEPS, REJECTED_M, SIGHT_PROB, LeadTracker,
+                           Sighting)
 from sim.camera import DOWN_CAMERA, FRONT_CAMERA
 
 
-def _s(n: float, e: float, p: float = 0.8, view: str = "front") -> Sighting:
-    return Sighting(n, e, p, view)
+def _s(n: float, e: float, p: float = 0.8, view: str = "front") -> tuple[Sighting]:
+    """One answer that sees one place."""
+    return (Sighting(n, e, p, view),)
 
 
 def test_two_agreeing_sightings_start_a_lead_at_their_mean() -> None:
@@ -31,9 +33,9 @@ def test_weak_far_or_scattered_sightings_start_nothing() -> None:
         t.update(_s(300.0, 0.0), 0.0, 0.0)  # beyond SIGHT_MAX_RANGE_M
         t.update(_s(40.0 + 60.0 * (k % 2), 0.0), 0.0, 0.0)  # alternating 60 m apart
     assert t.area() is None
-    t.update(None, 0.0, 0.0)
+    t.update((), 0.0, 0.0)
     t.update(_s(40.0, 0.0), 0.0, 0.0)
-    t.update(None, 0.0, 0.0)  # a gap resets the count
+    t.update((), 0.0, 0.0)  # a gap resets the count
     t.update(_s(40.0, 0.0), 0.0, 0.0)
     assert t.area() is None
 
@@ -54,7 +56,7 @@ def test_an_unseen_lead_is_dropped_and_its_place_ignored_afterwards() -> None:
     t = LeadTracker()
     t.update(_s(50.0, 0.0), 0.0, 0.0)
     t.update(_s(50.0, 0.0), 0.0, 0.0)
-    texts = [t.update(None, 0.0, 0.0) for _ in range(LEAD_PATIENCE_STEPS)]
+    texts = [t.update((), 0.0, 0.0) for _ in range(LEAD_PATIENCE_STEPS)]
     assert texts[-1] is not None and "dropped" in texts[-1] and all(x is None for x in texts[:-1])
     assert t.area() is None and t.rejected == [(50.0, 0.0)]
     for _ in range(4):
@@ -102,3 +104,37 @@ def test_mask_sighting_skips_cells_beyond_range_for_a_nearer_one() -> None:
     s = mask_sighting(mask, np.zeros(3), 0.0, 25.0)
     assert s is not None and s.prob == 0.4 and 0.0 < s.north_m < 40.0 and s.east_m < 0.0
     assert mask_sighting(np.where(np.arange(16)[:, None] < 3, 0.9, 0.0), np.zeros(3), 0.0, 25.0).prob == 0.0
+
+
+def test_a_refused_spot_is_passed_over_for_the_next_place_the_mask_sees() -> None:
+    t = LeadTracker()
+    t.refuse(50.0, 0.0)
+    car, truck = Sighting(52.0, 3.0, 0.9, "front"), Sighting(10.0, 80.0, 0.5, "front")
+    t.update((car, truck), 0.0, 0.0)
+    text = t.update((car, truck), 0.0, 0.0)
+    area = t.area()
+    assert text is not None and area is not None and (area.north_m, area.east_m) == (10.0, 80.0)
+    # one sighting is enough when asked (a vehicle stuck over a refused object rarely sees another twice)
+    t = LeadTracker()
+    t.refuse(50.0, 0.0)
+    assert t.update((car,), 0.0, 0.0, confirm=1) is None and t.area() is None  # the refused place: ignored
+    assert t.update((car, truck), 0.0, 0.0, confirm=1) is not None and t.area() is not None
+    # without the refusal the surer place is followed
+    t = LeadTracker()
+    t.update((car, truck), 0.0, 0.0)
+    t.update((car, truck), 0.0, 0.0)
+    assert t.area() is not None and (t.area().north_m, t.area().east_m) == (52.0, 3.0)
+
+
+def test_mask_sightings_lists_each_place_once_surest_first() -> None:
+    mask = np.zeros((16, 8))
+    mask[8 + 1, 1], mask[8 + 1, 2] = 0.9, 0.8  # one object over two nadir cells, north-west of the vehicle
+    mask[8 + 6, 6] = 0.5  # another, south-east
+    mask[8 + 7, 0] = SIGHT_PROB - 0.01  # too unsure
+    seen = mask_sightings(mask, np.zeros(3), 0.0, 30.0)
+    assert [s.prob for s in seen] == [0.9, 0.5] and all(s.view == "down" for s in seen)
+    assert seen[0].north_m > 0 > seen[0].east_m and seen[1].north_m < 0 < seen[1].east_m
+    assert math.dist((seen[0].north_m, seen[0].east_m), (seen[1].north_m, seen[1].east_m)) >= REJECTED_M
+    best = mask_sighting(mask, np.zeros(3), 0.0, 30.0)
+    assert best is not None and (best.north_m, best.east_m) == (seen[0].north_m, seen[0].east_m)
+    assert mask_sightings(mask, np.zeros(3), 0.0, float("nan")) == ()

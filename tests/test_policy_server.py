@@ -22,6 +22,7 @@ from flightapp.policy import Observation, PolicyResult, PolicyUnavailable
 from flightapp.policy_server import PerSessionServed, PolicyServer, ServerConfig
 from flightapp.remote_policy import HandshakeError, RemotePolicy
 from mission.action import Waypoint
+from mission.leads import Sighting
 from mission.spec import DirectionPrior
 
 
@@ -51,8 +52,11 @@ class EchoServed:
         out = []
         for obs, session in items:
             session["n"] += 1
+            # the places its mask would see: the step says which request they answer
+            seen = (Sighting(float(obs.step), -1.0, 0.6, "front"),
+                    Sighting(2.0, float(obs.step), 0.4, "down"))
             out.append(PolicyResult(Waypoint(float(obs.step), float(session["n"]), 0.0), 0.1, False,
-                                    info={"instruction": session.get("instruction")}))
+                                    info={"instruction": session.get("instruction")}, sightings=seen))
         return out
 
 
@@ -143,6 +147,9 @@ def test_freqnav_served_matches_the_local_policy() -> None:
             if b.sighting is not None:
                 assert a.sighting.view == b.sighting.view and abs(a.sighting.prob - b.sighting.prob) < 1e-5
                 assert math.dist((a.sighting.north_m, a.sighting.east_m), (b.sighting.north_m, b.sighting.east_m)) < 1e-3
+            assert len(a.sightings) == len(b.sightings)  # and every place it sees
+            for x, y in zip(a.sightings, b.sightings):
+                assert x.view == y.view and math.dist((x.north_m, x.east_m), (y.north_m, y.east_m)) < 1e-3
 
 
 def test_a_late_reply_is_dropped_and_never_executed() -> None:
@@ -176,6 +183,8 @@ def test_requests_from_several_vehicles_are_batched_and_kept_apart() -> None:
         for i in range(4):
             assert [r.waypoint.dx for r in results[i]] == [100.0 * i + k for k in range(5)]
             assert [r.waypoint.dz for r in results[i]] == [1.0, 2.0, 3.0, 4.0, 5.0]  # its own session
+            assert [[(x.north_m, x.east_m, x.view) for x in r.sightings] for r in results[i]] == [
+                [(100.0 * i + k, -1.0, "front"), (2.0, 100.0 * i + k, "down")] for k in range(5)]
         assert any(r.info["remote"]["server"]["batch_size"] >= 2 for rs in results.values() for r in rs)
 
 

@@ -62,6 +62,22 @@ def test_a_result_may_carry_a_checked_sighting(sighting, ok) -> None:  # type: i
             wire.decode(data)
 
 
+@pytest.mark.parametrize("sightings, ok", [
+    ([[12.5, -40.0, 0.8, "front"], [0.0, 0.0, 0.5, "down"]], True), ([], True),
+    ([[0.0, 0.0, 1.5, "down"]], False), ([[0.0, 0.0, 0.5, "down"]] * 17, False),
+    ([0.0, 0.0, 0.5, "down"], False),
+])
+def test_a_result_may_carry_every_place_the_mask_sees(sightings, ok) -> None:  # type: ignore[no-untyped-def]
+    data = wire.encode("result", seq=1, capture_time_s=0.0, waypoint=[0.0, 0.0, 0.0], stop_prob=0.0,
+                       grounded=False, confidence=None, bank=None, info={}, heatmap=None, timing={},
+                       sightings=sightings)
+    if ok:
+        assert wire.decode(data)["sightings"] == sightings
+    else:
+        with pytest.raises(wire.WireError, match="sightings"):
+            wire.decode(data)
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=2048))
 def test_random_bytes_never_crash_the_parser(data: bytes) -> None:

@@ -23,10 +23,11 @@ from flightapp.freqnav.config import VIEW_PX
 from flightapp.freqnav.inputs import history_vector
 from flightapp.freqnav.model import FreqNavModel
 from flightapp.freqnav.router import BANK_NAMES
-from flightapp.freqnav.sighting import mask_sighting
+from flightapp.freqnav.sighting import mask_sighting, mask_sightings
 from flightapp.policy import Observation, PolicyResult
 from flightapp.workers import THREADS_ENV
 from mission.action import Waypoint
+from mission.leads import Sighting
 
 
 def _view(img: np.ndarray) -> np.ndarray:
@@ -129,13 +130,16 @@ class FreqNavPolicy:
                     "heatmap_peak": peak, "heatmap_peak_cell": (int(row), int(col)),
                     "heatmap_peak_view": "front" if row < heat.shape[0] // 2 else "down",
                     "latency_s": latency, "batch_size": len(items)}
-            sighting = None
+            sighting: Sighting | None = None
+            sightings: tuple[Sighting, ...] = ()
             if pred.target_mask is not None:
-                sighting = mask_sighting(pred.target_mask[i].float().cpu().numpy(), o.position_ned, o.yaw_rad,
-                                         o.altitude_m)
+                mask = pred.target_mask[i].float().cpu().numpy()
+                sighting = mask_sighting(mask, o.position_ned, o.yaw_rad, o.altitude_m)
+                sightings = mask_sightings(mask, o.position_ned, o.yaw_rad, o.altitude_m)
             out.append(PolicyResult(Waypoint(float(a[0]), float(a[1]), float(a[2])), float(pred.stop_prob[i]),
                                     bool(score > self.threshold), confidence=score,
-                                    bank=bank if bank >= 0 else None, heatmap=heat, info=info, sighting=sighting))
+                                    bank=bank if bank >= 0 else None, heatmap=heat, info=info,
+                                    sighting=sighting, sightings=sightings))
         return out
 
 

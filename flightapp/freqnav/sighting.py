@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from mission.leads import SIGHT_MAX_RANGE_M, Sighting
+from mission.leads import MAX_SIGHTINGS, REJECTED_M, SIGHT_MAX_RANGE_M, SIGHT_PROB, Sighting
 from sim.camera import DOWN_CAMERA, FRONT_CAMERA, CameraModel
 
 MIN_RAY_DOWN = 0.05  # rays flatter than this (about 3 deg below the horizon) have no ground fix
@@ -36,22 +36,57 @@ def _grid_rays(rows: int, cols: int) -> np.ndarray:
     return np.concatenate([_cell_rays(FRONT_CAMERA, rows, cols), _cell_rays(DOWN_CAMERA, rows, cols)])
 
 
-def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
-                  max_range_m: float = SIGHT_MAX_RANGE_M) -> Sighting | None:
-    """The best-scored mask cell whose ground fix is within max_range_m, or None if no cell has one."""
-    mask = np.asarray(mask, dtype=np.float64)
+def _cell_fixes(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
+                max_range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Each mask cell's ground fix (north, east) and whether it has one within max_range_m; None when the
+    pose gives no fixes at all."""
     if not math.isfinite(altitude_m) or altitude_m <= 0.0 or not math.isfinite(yaw_rad):
         return None
-    rows, cols = mask.shape[0] // 2, mask.shape[1]
-    rays = _grid_rays(rows, cols)
+    rays = _grid_rays(mask.shape[0] // 2, mask.shape[1])
     down = rays[..., 2]
     t = altitude_m / np.where(down >= MIN_RAY_DOWN, down, np.nan)
     fwd, right = t * rays[..., 0], t * rays[..., 1]
     ok = np.isfinite(t) & (np.hypot(fwd, right) <= max_range_m)
-    if not ok.any():
-        return None
-    r, c = np.unravel_index(int(np.where(ok, mask, -1.0).argmax()), mask.shape)
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
-    north = float(position_ned[0]) + float(fwd[r, c] * cy - right[r, c] * sy)
-    east = float(position_ned[1]) + float(fwd[r, c] * sy + right[r, c] * cy)
-    return Sighting(north, east, float(mask[r, c]), "front" if r < rows else "down")
+    north = float(position_ned[0]) + fwd * cy - right * sy
+    east = float(position_ned[1]) + fwd * sy + right * cy
+    return north, east, ok
+
+
+def _sighting_at(mask: np.ndarray, fixes: tuple[np.ndarray, np.ndarray, np.ndarray], r: int,
+                 c: int) -> Sighting:
+    return Sighting(float(fixes[0][r, c]), float(fixes[1][r, c]), float(mask[r, c]),
+                    "front" if r < mask.shape[0] // 2 else "down")
+
+
+def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
+                  max_range_m: float = SIGHT_MAX_RANGE_M) -> Sighting | None:
+    """The best-scored mask cell whose ground fix is within max_range_m, or None if no cell has one."""
+    mask = np.asarray(mask, dtype=np.float64)
+    fixes = _cell_fixes(mask, position_ned, yaw_rad, altitude_m, max_range_m)
+    if fixes is None or not fixes[2].any():
+        return None
+    r, c = np.unravel_index(int(np.where(fixes[2], mask, -1.0).argmax()), mask.shape)
+    return _sighting_at(mask, fixes, int(r), int(c))
+
+
+def mask_sightings(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
+                   max_range_m: float = SIGHT_MAX_RANGE_M, min_prob: float = SIGHT_PROB,
+                   apart_m: float = REJECTED_M, limit: int = MAX_SIGHTINGS) -> tuple[Sighting, ...]:
+    """Every place the mask sees the named object: the cells scoring min_prob or more with a ground fix
+    within max_range_m, surest first, each at least apart_m from a surer one (one object covers several
+    cells). When the surest is refused by the landing check, the next may be the target."""
+    mask = np.asarray(mask, dtype=np.float64)
+    fixes = _cell_fixes(mask, position_ned, yaw_rad, altitude_m, max_range_m)
+    if fixes is None:
+        return ()
+    ok = fixes[2] & (mask >= min_prob)
+    out: list[Sighting] = []
+    for i in np.argsort(-np.where(ok, mask, -1.0), axis=None, kind="stable")[:int(ok.sum())]:
+        r, c = np.unravel_index(int(i), mask.shape)
+        s = _sighting_at(mask, fixes, int(r), int(c))
+        if all(math.dist((s.north_m, s.east_m), (o.north_m, o.east_m)) >= apart_m for o in out):
+            out.append(s)
+            if len(out) == limit:
+                break
+    return tuple(out)
