@@ -22,6 +22,7 @@ from mission.spec import MissionSpec, Timeouts
 from sim.scenario import default_scenario
 from sim.sitl import scenario_vehicle_kwargs
 from sim.vehicle import SimVehicle
+from sim.world import WorldObject
 
 
 def _steer(obs: Observation, goal: tuple[float, float], low_m: float, stop: bool) -> PolicyResult:
@@ -95,6 +96,21 @@ class SeesBoth(GoAndStop):
         return replace(_steer(obs, goal, 12.0, stop=True), sightings=self.seen)
 
 
+def _truck_and_red_car() -> tuple[WorldObject, WorldObject]:
+    """The default scenario's target, the red truck, and the red car near it."""
+    world = default_scenario().world()
+    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
+    assert world.target is not None
+    return world.target, car
+
+
+def _assert_landed_on(result: MissionResult, obj: WorldObject, within_m: float) -> None:
+    """The policy's own stop landed within ``within_m`` of the object."""
+    assert result.landed and result.policy_stopped
+    end = result.final_position_ned
+    assert math.hypot(end[0] - obj.north, end[1] - obj.east) < within_m
+
+
 def _fly_to(goal: tuple[float, float], check: str | LandingCheck, tmp_path: Path,
             instruction: str = "land on the red truck", policy: GoAndStop | None = None,
             max_steps: int = 110) -> tuple[MissionResult, str]:
@@ -116,10 +132,7 @@ def _fly_to(goal: tuple[float, float], check: str | LandingCheck, tmp_path: Path
 @pytest.mark.parametrize("check", ["colour", "learned"])
 def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_truck_land(
         check: str, tmp_path: Path) -> None:
-    world = default_scenario().world()
-    truck = world.target
-    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
-    assert truck is not None
+    truck, car = _truck_and_red_car()
     # Without the check the stop over the car lands: it is the check that refuses it.
     unchecked, _ = _fly_to((car.north, car.east), "none", tmp_path)
     assert unchecked.landed and unchecked.policy_stopped
@@ -133,24 +146,18 @@ def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_tru
         assert any(w in events for w in ("no object of the named colour and size confirmed yet",
                                          "confirmed one is"))
     landed, events = _fly_to((truck.north, truck.east), check, tmp_path)
-    assert landed.landed and landed.policy_stopped and "refused" not in events
-    end = landed.final_position_ned
-    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 5.0
+    assert "refused" not in events
+    _assert_landed_on(landed, truck, 5.0)
 
 
 def test_after_refused_stops_the_learned_check_sends_the_policy_to_the_target_it_confirmed_on_the_way(
         tmp_path: Path) -> None:
-    world = default_scenario().world()
-    truck = world.target
-    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
-    assert truck is not None
+    truck, car = _truck_and_red_car()
     policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
     result, events = _fly_to((car.north, car.east), "learned", tmp_path, policy=policy, max_steps=170)
     assert policy.passed and "refused" in events
     assert "landing check confirmed the target at" in events and "the prior's area moves there" in events
-    assert result.landed and result.policy_stopped
-    end = result.final_position_ned
-    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 8.0
+    _assert_landed_on(result, truck, 8.0)
     # the colour check leaves where to fly to the policy: it stays over the car, refused
     policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
     result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
@@ -159,18 +166,13 @@ def test_after_refused_stops_the_learned_check_sends_the_policy_to_the_target_it
 
 def test_after_refused_stops_with_nothing_confirmed_the_policy_is_sent_where_its_mask_also_sees_the_target(
         tmp_path: Path) -> None:
-    world = default_scenario().world()
-    truck = world.target
-    car = next(o for o in world.objects if o.category == "car" and o.colour == "red")
-    assert truck is not None
+    truck, car = _truck_and_red_car()
     policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
     result, events = _fly_to((car.north, car.east), "learned", tmp_path, policy=policy, max_steps=170)
     # the truck never passed under the vehicle: nothing confirmed, so the mask's other place is followed
     assert "refused" in events and "landing check confirmed the target at" not in events
     assert f"following a sighting of the target at ({truck.north:.0f}, {truck.east:.0f}) m" in events
-    assert result.landed and result.policy_stopped
-    end = result.final_position_ned
-    assert math.hypot(end[0] - truck.north, end[1] - truck.east) < 8.0
+    _assert_landed_on(result, truck, 8.0)
     # the colour check does not redirect the policy: it stays over the car, refused
     policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
     result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
