@@ -3,7 +3,8 @@
 Reads a mission log (finalised, or salvaged up to where a killed run left it) and reports the
 outcome, distance/landing error, path, duration, altitude/speed/battery, the phase timeline with
 its reasons, envelope interventions, operator takeovers, the landing check's refused stops (with
-what it saw there) and handovers, policy latency and deadline misses, and per-topic rates with their
+what it saw there), handovers and the leads followed after them, policy latency and deadline misses,
+and per-topic rates with their
 largest gaps. ``--plot OUT.png`` draws a Flight-Review-style figure
 (flightapp.review_plot); ``--json`` prints the summary as one JSON object.
 
@@ -27,6 +28,7 @@ import numpy as np
 
 from flightapp.arguments import ArgumentParser
 from flightapp.errors import UserError
+from mission.leads import LEAD_EVENT
 
 __all__ = ["SUCCESS_RADIUS_M", "FlightData", "format_summary", "load", "main", "summarise", "summarise_data"]
 
@@ -354,9 +356,13 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
         if lvl in ("WARN", "ERROR", "FATAL")
     ]
 
-    # the runner's landing-check events (flightapp/runner.py): refused stops, handovers, words not judged
-    check_events = [{"t_s": round(t - start_t, 2), "text": txt} for t, _, txt in data.events
-                    if "landing check" in txt]
+    # the runner's landing-check events (flightapp/runner.py): refused stops, handovers, words not judged,
+    # and the leads followed once stops have been refused
+    check_events, refused = [], False
+    for t, _, txt in data.events:
+        refused = refused or " refused: " in txt
+        if "landing check" in txt or (refused and txt.startswith(LEAD_EVENT)):
+            check_events.append({"t_s": round(t - start_t, 2), "text": txt})
 
     note = None
     if not data.finalised:
@@ -414,6 +420,7 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
         "landing_check": {
             "refused": sum(" refused: " in e["text"] for e in check_events),
             "handovers": sum("moves there" in e["text"] for e in check_events),
+            "leads": sum(e["text"].startswith(LEAD_EVENT) for e in check_events),
             "first": check_events[:FIRST_N],
         },
         "topics": topics,
@@ -479,7 +486,7 @@ def format_summary(s: dict[str, Any]) -> str:
     check = s["landing_check"]
     if check["first"]:
         lines.append(f"  landing   {check['refused']} stop(s) refused by the landing check, "
-                     f"{check['handovers']} handover(s)")
+                     f"{check['handovers']} handover(s), {check['leads']} lead(s) followed after them")
         for e in check["first"]:
             lines.append(f"    {e['t_s']:7.1f} s  {e['text']}")
     lines.append("  phases")

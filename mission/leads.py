@@ -31,6 +31,7 @@ LEAD_PATIENCE_STEPS = 8  # answers without a supporting sighting before the lead
 LEAD_OVERHEAD_M = 15.0
 LEAD_OVERHEAD_STEPS = 20  # answers this close to the lead without a stop: the policy does not want it
 REJECTED_M = 25.0  # sightings this close to a dropped lead or a refused stop are ignored
+LEAD_EVENT = "following a sighting"  # how a lead's event begins (flightapp review counts them)
 MAX_SIGHTINGS = 4  # places per answer (flightapp/freqnav/sighting.py mask_sightings)
 NEAR_WEIGHT, FAR_WEIGHT = 0.6, 0.3  # how far a new sighting moves the lead: nadir fixes are sharper
 
@@ -118,7 +119,8 @@ class LeadTracker:
             return None
         self.lead = Lead(s.north_m, s.east_m)
         self._candidate, self._agreeing = None, 0
-        return f"following a sighting of the target at ({s.north_m:.0f}, {s.east_m:.0f}) m ({s.view} view, p={s.prob:.2f})"
+        return (f"{LEAD_EVENT} of the target at ({s.north_m:.0f}, {s.east_m:.0f}) m "
+                f"({s.view} view, p={s.prob:.2f})")
 
     def _drop(self, why: str) -> str:
         assert self.lead is not None

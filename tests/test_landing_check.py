@@ -173,6 +173,13 @@ def test_after_refused_stops_with_nothing_confirmed_the_policy_is_sent_where_its
     assert "refused" in events and "landing check confirmed the target at" not in events
     assert f"following a sighting of the target at ({truck.north:.0f}, {truck.east:.0f}) m" in events
     _assert_landed_on(result, truck, 8.0)
+    # the flight review counts the lead among the landing check's events
+    from flightapp.review import format_summary, summarise
+
+    (log,) = tmp_path.glob("*-check-learned*.mcap")
+    check = summarise(log)["landing_check"]
+    assert check["leads"] == 1 and check["refused"] == events.count(" refused: ") >= 3
+    assert "1 lead(s) followed after them" in format_summary(summarise(log))
     # the colour check does not redirect the policy: it stays over the car, refused
     policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
     result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
@@ -233,6 +240,7 @@ def test_the_flight_review_lists_the_refused_stops_and_what_the_check_saw(tmp_pa
     check = summarise(log)["landing_check"]
     assert not result.landed and check["refused"] == events.count(" refused: ") >= 1
     assert check["handovers"] == 0  # the truck was never under the vehicle: no spot to send it to
+    assert check["leads"] == 0  # GoAndStop's answers carry no sightings
     text = format_summary(summarise(log))
     assert f"{check['refused']} stop(s) refused by the landing check" in text
     assert "views within 4 m read an object" in text
