@@ -4,8 +4,7 @@ Reads a mission log (finalised, or salvaged up to where a killed run left it) an
 outcome, distance/landing error, path, duration, altitude/speed/battery, the phase timeline with
 its reasons, envelope interventions, operator takeovers, the landing check's refused stops (with
 what it saw there), handovers and the leads followed after them, policy latency and deadline misses,
-and per-topic rates with their
-largest gaps. ``--plot OUT.png`` draws a Flight-Review-style figure
+and per-topic rates with their largest gaps. ``--plot OUT.png`` draws a Flight-Review-style figure
 (flightapp.review_plot); ``--json`` prints the summary as one JSON object.
 
 The outcome comes from ``/mission/outcome`` when the log has it; otherwise (a truncated log) it
@@ -358,7 +357,8 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
 
     # the runner's landing-check events (flightapp/runner.py): refused stops, handovers, words not judged,
     # and the leads followed once stops have been refused
-    check_events, refused = [], False
+    check_events: list[dict[str, Any]] = []
+    refused = False
     for t, _, txt in data.events:
         refused = refused or " refused: " in txt
         if "landing check" in txt or (refused and txt.startswith(LEAD_EVENT)):
