@@ -25,7 +25,7 @@ from flightapp.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from flightapp.policy import Observation, Policy, PolicyResult, PolicyUnavailable
 from flightapp.vehicle import Telemetry, Vehicle, VehicleError
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
-from mission.leads import LEAD_CONFIRM, LeadTracker, Sighting
+from mission.leads import LEAD_CONFIRM, LeadTracker
 from mission.search import SearchPlan, parse_compass
 from mission.spec import MissionSpec, RoughTarget, direction_prior, wrap_pi
 from mission.state_machine import (
@@ -343,12 +343,9 @@ class MissionRunner:
         stuck = self._redirecting and self._handover is None
         if self._search is None and not stuck:
             return
-        if result is None:
-            seen: tuple[Sighting, ...] = ()
-        elif stuck:
-            seen = result.places_seen()
-        else:  # a search follows the surest place only, as it was measured (README, "Leads")
-            seen = () if result.sighting is None else (result.sighting,)
+        seen = () if result is None else result.places_seen()
+        if not stuck:
+            seen = seen[:1]  # a search follows the surest place only, as it was measured (README, "Leads")
         text = self._leads.update(seen, float(obs.position_ned[0]), float(obs.position_ned[1]),
                                   confirm=STUCK_LEAD_CONFIRM if stuck else LEAD_CONFIRM)
         if text is not None:
