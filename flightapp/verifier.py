@@ -206,8 +206,14 @@ def mean_reading(readings: list[Reading]) -> Reading:
     """The average of several views' reads of one place (the head ran for all of them or for none). Averaged
     before judging, a colour or size read off by a few views' noise still lands near the true one: judged
     view by view and then averaged, a silver boat read 0.28 on average, below the bar, for 100 answers
-    (docs/experiments.md, session 37)."""
-    attrs = None if readings[0].attributes is None else np.mean([r.attributes for r in readings], axis=0)
+    (docs/experiments.md, session 37). The attributes are averaged over the views that show an object (the
+    classifier's NONE below one half) where any does: the head was taught on object views only, and what
+    it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the object's."""
+    attrs = None
+    if readings[0].attributes is not None:
+        # NONE is the last category (VerifierConfig.category_words)
+        shown = [r.attributes for r in readings if r.category[-1] < 0.5] or [r.attributes for r in readings]
+        attrs = np.mean(shown, axis=0)
     return Reading(np.mean([r.category for r in readings], axis=0),
                    np.mean([r.colour for r in readings], axis=0), attrs)
 

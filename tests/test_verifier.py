@@ -132,6 +132,24 @@ def test_several_views_are_judged_by_their_reads_averaged() -> None:
     assert mean.something == pytest.approx(np.mean([v.something for v in singles]), abs=1e-12)
 
 
+def test_views_of_bare_ground_do_not_colour_the_objects_read() -> None:
+    taught = ("white", "grey", "beige", "red")
+    cfg = VerifierConfig(taught_colours=tuple((n, *ALL_COLOURS[n]) for n in taught))
+    silver = tuple(255 * np.asarray(LEXICON_RGB["silver"]))
+    boat = _reading(cfg, "other", "other", silver, SIZES_M["boat"])
+    # the head's read of a snowfield: white, and the size of a car
+    snow = _reading(cfg, NONE, "other", ALL_COLOURS["white"], SIZES_M["car"])
+    mean = mean_reading([boat, snow, snow])
+    assert mean.attributes == pytest.approx(boat.attributes)
+    verdict = judge(cfg, mean, "silver", "boat")
+    assert verdict.colour is not None and verdict.colour > 0.5
+    assert verdict.category is not None and verdict.category > DEFAULT_THRESHOLD
+    # whether there is an object at all is still asked of every view: here most show none
+    assert verdict.something < 0.5 and not verdict.matches(DEFAULT_THRESHOLD)
+    # with no view showing an object the attributes are all the views' (nothing else to read)
+    assert mean_reading([snow, snow]).attributes == pytest.approx(snow.attributes)
+
+
 def test_with_an_attribute_head_lexicon_words_are_judged_and_others_still_not() -> None:
     plain = VerifierConfig()
     with_head = VerifierConfig(taught_colours=(("red", 200, 30, 35),))
