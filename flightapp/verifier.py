@@ -151,16 +151,20 @@ class Verifier(nn.Module):
 
 class AttributeHead(nn.Module):
     """The ATTRIBUTES of what lies under the vehicle, fitted on a frozen Verifier's stem and features. The
-    colour is the view's own pixels where a learnt attention over a 2 m grid puts the object, corrected:
-    from the pooled features alone, taught to name colours rather than to measure them, a silver object
-    reads as white or as grey (docs/experiments.md, session 36)."""
+    colour is the view's own pixels where a learnt attention puts the object, corrected: from the pooled
+    features alone, taught to name colours rather than to measure them, a silver object reads as white or
+    as grey (docs/experiments.md, session 36). The attention is per pixel (0.25 m): no 2 m cell of a bicycle
+    is the bicycle alone, and a correction unmixing such cells read held-out orange with an rms error of 19
+    RGB units, against 9 per pixel (session 39)."""
 
-    GRID = 16
+    PIXEL_CHANNELS = 8
 
     def __init__(self, n_features: int, channels: int) -> None:
         super().__init__()
+        c = self.PIXEL_CHANNELS
         self.attend_features = nn.Conv2d(channels, 1, 1)
-        self.attend_pixels = nn.Conv2d(3, 1, 3, padding=1)
+        self.attend_pixels = nn.Sequential(nn.Conv2d(3, c, 3, padding=1), nn.GELU(),
+                                           nn.Conv2d(c, c, 3, padding=1), nn.GELU(), nn.Conv2d(c, 1, 1))
         self.mlp = nn.Sequential(nn.Linear(n_features + 3, 256), nn.GELU(), nn.Linear(256, len(ATTRIBUTES)))
         self.register_buffer("feature_mean", torch.zeros(n_features))
         self.register_buffer("feature_std", torch.ones(n_features))
@@ -169,8 +173,9 @@ class AttributeHead(nn.Module):
         """(B, C, 8, 8) stem map, (B, n_features) features, (B, 3, VIEW_PX, VIEW_PX) views -> (B, 6)."""
         import torch.nn.functional as F
 
-        rgb = F.avg_pool2d(views / 255.0, VIEW_PX // self.GRID)
-        logits = F.interpolate(self.attend_features(stem), size=rgb.shape[-2:], mode="nearest")
+        rgb = (views / 255.0).contiguous(memory_format=torch.channels_last)  # 2-3x faster convolutions on CPU
+        logits = F.interpolate(self.attend_features(stem), size=rgb.shape[-2:], mode="bilinear",
+                               align_corners=False)
         w = (logits + self.attend_pixels(rgb)).flatten(1).softmax(-1)
         colour = (rgb.flatten(2) * w[:, None]).sum(-1)
         out = self.mlp(torch.cat([(features - self.feature_mean) / self.feature_std, colour], dim=1))

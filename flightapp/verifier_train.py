@@ -45,6 +45,7 @@ TILT_DEG = 4.0  # roll and pitch of a vehicle that is nearly hovering
 PAINT_SHARE = 0.5
 HELD_OUT_MARGIN = 60.0
 PAINTED = "painted"
+ATTRIBUTE_BATCH = 64  # views per step of the attribute head's fit: its attention runs at full resolution
 
 
 @dataclass(frozen=True)
@@ -312,7 +313,7 @@ def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # ty
     gen = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="attributes", unit="step", file=sys.stderr, disable=not progress):
         f, z, x = cache[step % len(cache)]
-        idx = torch.randint(len(z), (256,), generator=gen)
+        idx = torch.randint(len(z), (ATTRIBUTE_BATCH,), generator=gen)
         pred = head(f[idx].float(), z[idx], x[idx].float())
         loss = (((pred - y[idx]) ** 2) * weight).mean()
         opt.zero_grad()
