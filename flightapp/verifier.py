@@ -45,6 +45,7 @@ ATTRIBUTES = ("red", "green", "blue", "log length", "log width", "log height")  
 COLOUR_SIGMA_RGB = 30.0
 SIZE_SIGMA_LOG = 0.2
 NONE = "none"
+SHOWS_OBJECT = 0.5  # a view, or a place's views averaged, shows an object when P(NONE) is below this
 OTHER = "other"
 SEEN_CATEGORIES = ("truck", "car", "van", "bus", "tent", "container")
 SEEN_COLOURS = ("red", "blue", "white", "yellow", "green", "black")
@@ -193,7 +194,7 @@ class Verdict:
 
     def matches(self, threshold: float) -> bool:
         """An object is there and neither known word is refused (below ``threshold``)."""
-        return self.something > 0.5 and all(p is None or p >= threshold
+        return self.something > 1.0 - SHOWS_OBJECT and all(p is None or p >= threshold
                                             for p in (self.category, self.colour))
 
 
@@ -211,13 +212,15 @@ def mean_reading(readings: list[Reading]) -> Reading:
     """The average of several views' reads of one place (the head ran for all of them or for none). Averaged
     before judging, a colour or size read off by a few views' noise still lands near the true one: judged
     view by view and then averaged, a silver boat read 0.28 on average, below the bar, for 100 answers
-    (docs/experiments.md, session 37). The attributes are averaged over the views that show an object (the
-    classifier's NONE below one half) where any does: the head was taught on object views only, and what
-    it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the object's."""
+    (docs/experiments.md, session 37). The attributes are averaged over the views that show an object
+    (the classifier's NONE below SHOWS_OBJECT) where any does: the head was taught on object views only,
+    and what it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the
+    object's."""
     attrs = None
     if readings[0].attributes is not None:
         # NONE is the last category (VerifierConfig.category_words)
-        shown = [r.attributes for r in readings if r.category[-1] < 0.5] or [r.attributes for r in readings]
+        shown = ([r.attributes for r in readings if r.category[-1] < SHOWS_OBJECT]
+                 or [r.attributes for r in readings])
         attrs = np.mean(shown, axis=0)
     return Reading(np.mean([r.category for r in readings], axis=0),
                    np.mean([r.colour for r in readings], axis=0), attrs)
