@@ -73,8 +73,9 @@ def test_training_on_rendered_views_teaches_objects_from_bare_ground() -> None:
     none = VerifierConfig().categories.index(NONE)
     assert (train.category == none).any() and (train.category != none).any()
     untrained = score(Verifier(VerifierConfig()).eval(), test, 0.2)
-    # 300 steps: half the views are from 6-14 m now, where a long object is seen only in part
-    model = train_verifier(train, test, steps=300, batch=32, lr=2e-3, seed=0)
+    # 200 steps (here: empty 90 %, own 64 %, category 57 %; 300 steps: 94, 74, 57): half the views are from
+    # 6-14 m, where a long object is seen only in part
+    model = train_verifier(train, test, steps=200, batch=32, lr=2e-3, seed=0)
     s = score(model, test, 0.2)
     # bare ground is a third of the views; telling it from an object needs the pixels, not the prior
     assert s.empty_rejected > 70.0 and s.own_accepted > 50.0
