@@ -4,7 +4,10 @@ Two faults a policy cannot see for itself: a black frame (a dead sensor or a len
 would search forever, or worse, ground on noise) and a frozen stream (a stuck driver repeating its
 last frame: the policy would keep steering toward where the target *was*). A hovering vehicle can
 legitimately see the same picture twice, so a repeat counts as frozen only if the vehicle moved or
-turned since that picture was first seen; once frozen, it stays so until the picture changes.
+turned since that picture was first seen; once frozen, it stays so until the picture changes. A
+picture with no detail (one flat shade: the down view over a bare car park) looks the same after any
+move or turn, so its repeats prove nothing: turning over one, a simulated vehicle was handed to the
+operator as "down camera frozen" (docs/experiments.md, session 40).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 BLACK_MEAN = 3.0  # mean 8-bit intensity below which a frame is black
 MOVED_M = 1.5  # motion since the repeated frame was first seen that proves the stream is stuck
 TURNED_RAD = math.radians(8.0)
+FLAT_STD = 1.0  # a frame whose every channel varies less than this (8-bit levels) over the image is flat
 
 
 @dataclass
@@ -45,7 +49,7 @@ class CameraHealth:
                 p0, y0 = st.first_pose
                 moved = float(np.linalg.norm(np.asarray(position_ned, float)[:2] - p0[:2]))
                 turned = abs(math.remainder(yaw_rad - y0, math.tau))
-                if st.frozen or moved > MOVED_M or turned > TURNED_RAD:
+                if st.frozen or (moved > MOVED_M or turned > TURNED_RAD) and not _flat(img):
                     st.frozen = True
                     faults.append(f"{name} camera frozen")
             else:
@@ -53,3 +57,8 @@ class CameraHealth:
                 st.first_pose = (np.asarray(position_ned, float).copy(), float(yaw_rad))
                 st.frozen = False
         return ", ".join(faults) or None
+
+
+def _flat(img: np.ndarray) -> bool:
+    """Whether a frame is one shade all over (the same after any move or turn)."""
+    return bool((img.reshape(-1, img.shape[-1]).std(axis=0) < FLAT_STD).all())

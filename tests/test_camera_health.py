@@ -43,3 +43,18 @@ def test_turning_in_place_with_a_stuck_picture_is_frozen() -> None:
     pos = np.array([0.0, 0.0, -20.0])
     assert h.check(f, d, pos, 0.0) is None
     assert h.check(f, d, pos, math.radians(20)) == "front camera frozen, down camera frozen"
+
+
+def test_a_flat_picture_repeated_while_turning_is_not_frozen() -> None:
+    # the down view over one flat shade of ground (unseen-object episode 146: urban, 11 m up)
+    h = CameraHealth()
+    f, flat = img(), np.full((224, 224, 3), (135, 137, 135), np.uint8)
+    pos = np.array([0.0, 0.0, -11.0])
+    assert h.check(f, flat, pos, 0.0) is None
+    assert h.check(img(), flat.copy(), pos, math.radians(20)) is None
+    assert h.check(img(), flat.copy(), pos + np.array([4.0, 0, 0]), math.radians(40)) is None
+    # one detail in it, and the same repeat is a stuck stream again
+    dotted = flat.copy()
+    dotted[100:120, 100:120] = 30
+    assert h.check(img(), dotted, pos, 0.0) is None
+    assert h.check(img(), dotted.copy(), pos, math.radians(20)) == "down camera frozen"
