@@ -49,7 +49,7 @@ class CameraHealth:
                 p0, y0 = st.first_pose
                 moved = float(np.linalg.norm(np.asarray(position_ned, float)[:2] - p0[:2]))
                 turned = abs(math.remainder(yaw_rad - y0, math.tau))
-                if st.frozen or (moved > MOVED_M or turned > TURNED_RAD) and not _flat(img):
+                if st.frozen or ((moved > MOVED_M or turned > TURNED_RAD) and not _flat(img)):
                     st.frozen = True
                     faults.append(f"{name} camera frozen")
             else:
