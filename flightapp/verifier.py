@@ -212,16 +212,19 @@ def mean_reading(readings: list[Reading]) -> Reading:
     """The average of several views' reads of one place (the head ran for all of them or for none). Averaged
     before judging, a colour or size read off by a few views' noise still lands near the true one: judged
     view by view and then averaged, a silver boat read 0.28 on average, below the bar, for 100 answers
-    (docs/experiments.md, session 37). The attributes are averaged over the views that show an object
-    (the classifier's NONE below SHOWS_OBJECT) where any does: the head was taught on object views only,
-    and what it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the
-    object's."""
-    attrs = None
+    (docs/experiments.md, session 37).
+
+    Where the head ran (a word the classifier never learnt) the place is read from the views that show an
+    object (the classifier's NONE below SHOWS_OBJECT) where any does: the head was taught on object views
+    only, and what it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the
+    object's (session 39); and the views within a stop's radius that miss a small object (a bicycle is
+    under the vehicle only within a metre or so) say nothing of it, so one view that shows a matching
+    object speaks for the place (session 40). For learnt words every view is averaged: most of them must
+    show the object, which kept landings off objects glimpsed at a stop's edge (session 39)."""
     if readings[0].attributes is not None:
         # NONE is the last category (VerifierConfig.category_words)
-        shown = ([r.attributes for r in readings if r.category[-1] < SHOWS_OBJECT]
-                 or [r.attributes for r in readings])
-        attrs = np.mean(shown, axis=0)
+        readings = [r for r in readings if r.category[-1] < SHOWS_OBJECT] or readings
+    attrs = None if readings[0].attributes is None else np.mean([r.attributes for r in readings], axis=0)
     return Reading(np.mean([r.category for r in readings], axis=0),
                    np.mean([r.colour for r in readings], axis=0), attrs)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -145,10 +146,17 @@ def test_views_of_bare_ground_do_not_colour_the_objects_read() -> None:
     verdict = judge(cfg, mean, "silver", "boat")
     assert verdict.colour is not None and verdict.colour > 0.5
     assert verdict.category is not None and verdict.category > DEFAULT_THRESHOLD
-    # whether there is an object at all is still asked of every view: here most show none
-    assert verdict.something < 0.5 and not verdict.matches(DEFAULT_THRESHOLD)
+    # the one view that shows the boat speaks for the place, though most views show bare ground (a small
+    # object is under only a few of the views within a stop's radius)
+    assert verdict.something > 0.5 and verdict.matches(DEFAULT_THRESHOLD)
     # with no view showing an object the attributes are all the views' (nothing else to read)
     assert mean_reading([snow, snow]).attributes == pytest.approx(snow.attributes)
+    assert not judge(cfg, mean_reading([snow, snow]), "silver", "boat").matches(DEFAULT_THRESHOLD)
+    # learnt words (the head did not run): every view is averaged, so most must show the named object
+    truck = replace(_reading(cfg, "truck", "red", ALL_COLOURS["red"], SIZES_M["truck"]), attributes=None)
+    ground = replace(snow, attributes=None)
+    assert judge(cfg, mean_reading([truck, truck, ground]), "red", "truck").matches(DEFAULT_THRESHOLD)
+    assert not judge(cfg, mean_reading([truck, ground, ground]), "red", "truck").matches(DEFAULT_THRESHOLD)
 
 
 def test_with_an_attribute_head_lexicon_words_are_judged_and_others_still_not() -> None:
