@@ -219,8 +219,9 @@ def mean_reading(readings: list[Reading]) -> Reading:
     only, and what it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the
     object's (session 39); and the views within a stop's radius that miss a small object (a bicycle is
     under the vehicle only within a metre or so) say nothing of it, so one view that shows a matching
-    object speaks for the place (session 40). For learnt words every view is averaged: most of them must
-    show the object, which kept landings off objects glimpsed at a stop's edge (session 39)."""
+    object speaks for the place (session 40). For learnt words every view is averaged, so most must show
+    the named object: read from the object views alone, 5 seen and unseen-map flights of 288 would have
+    landed on another object (offline, sessions 39-40)."""
     if readings[0].attributes is not None:
         # NONE is the last category (VerifierConfig.category_words)
         readings = [r for r in readings if r.category[-1] < SHOWS_OBJECT] or readings
