@@ -185,11 +185,11 @@ def test_the_attribute_head_learns_to_read_colour_and_size_and_round_trips(tmp_p
                 float(np.sqrt(((a[:, 3:5] - y[:, 3:5]) ** 2).mean())))
 
     untrained = fit_attribute_head(base, train, steps=0, seed=0)
-    # 100 steps of 32 (the recipe's 3,000 of 64 take 20 min): the colour error falls by over a third
-    model = fit_attribute_head(base, train, steps=100, seed=0, lr=5e-3, batch=32)
+    # 200 steps at lr 2e-3 (the recipe's 3,000 take 20 min): errors here 0.48 and 0.30 of the untrained head's
+    model = fit_attribute_head(base, train, steps=200, seed=0, lr=2e-3)
     assert model.config.has_attributes and "red" in [c[0] for c in model.config.taught_colours]
     (rgb0, size0), (rgb1, size1) = rms(untrained), rms(model)
-    assert rgb1 < 0.65 * rgb0 and size1 < 0.5 * size0
+    assert rgb1 < 0.5 * rgb0 and size1 < 0.5 * size0
     # the classifier is the frozen one: its answers do not move
     imgs = np.random.default_rng(1).integers(0, 255, (2, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)
     assert verdicts(model, imgs, np.array([10.0, 20.0]), "red", "truck") == \
