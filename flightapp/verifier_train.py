@@ -271,9 +271,8 @@ def train_verifier(train: VerifierViews, test: VerifierViews, steps: int, batch:
 
 
 def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # type: ignore[no-untyped-def]
-                       progress: bool = False, lr: float = 1e-3, batch: int = ATTRIBUTE_BATCH):
-    """A copy of ``model`` (frozen) with an attribute head fitted to ``train``'s object views, ``batch`` views
-    a step."""
+                       progress: bool = False, lr: float = 1e-3):
+    """A copy of ``model`` (frozen) with an attribute head fitted to ``train``'s object views."""
     import torch
     from tqdm import tqdm
 
@@ -314,7 +313,7 @@ def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # ty
     gen = torch.Generator().manual_seed(seed)
     for step in tqdm(range(steps), desc="attributes", unit="step", file=sys.stderr, disable=not progress):
         f, z, x = cache[step % len(cache)]
-        idx = torch.randint(len(z), (batch,), generator=gen)
+        idx = torch.randint(len(z), (ATTRIBUTE_BATCH,), generator=gen)
         pred = head(f[idx].float(), z[idx], x[idx].float())
         loss = (((pred - y[idx]) ** 2) * weight).mean()
         opt.zero_grad()
