@@ -5,15 +5,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in, output_file
 from flightapp.errors import UserError
 
 
 def main(argv: list[str]) -> int:
     p = ArgumentParser(prog="flightapp bench", description=__doc__)
     p.add_argument("what", choices=["camera", "policy", "remote"], help="which benchmark")
-    p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
-    p.add_argument("--frames", type=int, default=400, help="camera: frames per view")
+    p.add_argument("--json", metavar="FILE", type=output_file, help="also write the results as JSON")
+    p.add_argument("--frames", type=int_in(1), default=400, help="camera: frames per view")
     p.add_argument("--steps", type=int, default=20, help="policy/remote: timed steps per configuration")
     p.add_argument("--vehicles", type=int, default=4, help="remote: concurrent vehicles for the throughput run")
     args = p.parse_args(argv)

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in
 from flightapp.errors import UserError
 from flightapp.evaluate import MAX_EVAL_EPISODES, SPLIT_SEED_BASE
 from flightapp.workers import share_cores
@@ -332,12 +332,12 @@ def main(argv: list[str]) -> int:
                    help="wide: the seen words and many more; broad: wide and ~60 more categories (training "
                         "only; none held out)")
     p.add_argument("--episodes", type=int, default=400)
-    p.add_argument("--start-index", type=int, default=0, help="first episode index (to extend a dataset)")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--start-index", type=int_in(0), default=0, help="first episode index (to extend a dataset)")
+    p.add_argument("--workers", type=int_in(1), default=2)
     p.add_argument("--noise", type=float, default=0.3, help="probability of a perturbed executed action")
     p.add_argument("--dagger", metavar="CHECKPOINT", help="execute this learner's actions (DAgger)")
     p.add_argument("--beta", type=float, default=0.5, help="DAgger: probability of executing the expert")
-    p.add_argument("--max-steps", type=int, default=150)
+    p.add_argument("--max-steps", type=int_in(1), default=150)
     p.add_argument("--search-fraction", type=float, default=0.0,
                    help="share of episodes flown without an area prior: the mission's search pattern, "
                         "labelled by an expert that searches until it sees the target")

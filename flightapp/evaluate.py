@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in, output_file
 from flightapp.compare import paired_line, paired_rows
 from flightapp.errors import UserError
 from flightapp.landing_check import LANDING_CHECKS
@@ -215,7 +215,7 @@ def main(argv: list[str]) -> int:
                    help="first episode (default 0; the README's tables use episodes 0..N-1)")
     p.add_argument("--policy", action="append", help=f"repeatable; default: {' '.join(DEFAULT_POLICIES)}")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--max-steps", type=int, default=200, help="horizon per episode (TravelUAV: 200)")
+    p.add_argument("--max-steps", type=int_in(1), default=200, help="horizon per episode (TravelUAV: 200)")
     p.add_argument("--checkpoint", help="FreqNav checkpoint directory (default: the shipped one)")
     p.add_argument("--prior", default="benchmark", choices=PRIOR_MODES,
                    help="benchmark: a rough target area every episode (default); scenario: only the "
@@ -228,7 +228,7 @@ def main(argv: list[str]) -> int:
                         "object (flightapp mission's default); learned: where the learned verifier sees it; "
                         "none (default here): the policy's own stop, "
                         "as the policies are compared")
-    p.add_argument("--json", metavar="FILE", help="write rows (and per-episode details) as JSON")
+    p.add_argument("--json", metavar="FILE", type=output_file, help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
     try:
         Thresholds(stop_threshold=args.stop_threshold)

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, output_file
 from flightapp.errors import UserError
 from flightapp.policy import Observation, PolicyResult, PolicyUnavailable
 from mission.action import Waypoint
@@ -421,7 +421,7 @@ def format_table(outcomes: list[FaultOutcome]) -> str:
 def main(argv: list[str]) -> int:
     p = ArgumentParser(prog="flightapp faults", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--json", metavar="FILE", help="also write the outcomes as JSON")
+    p.add_argument("--json", metavar="FILE", type=output_file, help="also write the outcomes as JSON")
     p.add_argument("--only", nargs="+", metavar="FAULT", help="run only these cases")
     p.add_argument("--no-mavlink", action="store_true", help="skip the real-time MAVLink cases")
     p.add_argument("--log-dir", help="keep each case's MCAP here (default: a temporary directory)")

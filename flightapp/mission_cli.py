@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in
 from flightapp.errors import UserError
 from flightapp.landing_check import LANDING_CHECKS, make_landing_check
 from flightapp.runner import MissionResult, MissionRunner, OperatorInbox, RunnerConfig
@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="take control of a vehicle that is already flying (off by default: after a restart "
                         "the app leaves an airborne vehicle to its pilot)")
     p.add_argument("--tui", action="store_true", help="watch the flight in a terminal dashboard")
-    p.add_argument("--monitor-port", type=int, metavar="PORT",
+    p.add_argument("--monitor-port", type=int_in(1, 65535), metavar="PORT",
                    help="serve the live state on 127.0.0.1:PORT for `flightapp monitor --port PORT`")
     return p
 

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in
 from flightapp.errors import UserError
 
 if TYPE_CHECKING:
@@ -278,7 +278,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--batch-size", type=int, default=32, help="views per step (each asked three times)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
+    p.add_argument("--threads", type=int_in(0), default=0, help="torch CPU threads (0 = torch's default)")
     a = p.parse_args(argv)
     if min(a.worlds, a.test_worlds, a.steps, a.batch_size) < 1 or not (math.isfinite(a.lr) and a.lr > 0):
         raise UserError("--worlds, --test-worlds, --steps, --batch-size and --lr must be positive")

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, float_above, int_in
 from flightapp.errors import UserError
 from flightapp.referents import category_cells
 
@@ -634,19 +634,17 @@ def main(argv: list[str]) -> int:
     p.add_argument("--out", default="runs/freqnav-tiny", help="checkpoint directory")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--unrouted", action="store_true", help="the ablation: all 128 visual tokens")
-    p.add_argument("--stage1-steps", type=int, default=2000)
-    p.add_argument("--stage2-steps", type=int, default=2000)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-4)
-    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--stage1-steps", type=int_in(0), default=2000)
+    p.add_argument("--stage2-steps", type=int_in(0), default=2000)
+    p.add_argument("--batch-size", type=int_in(1), default=32)
+    p.add_argument("--lr", type=float_above(0.0), default=1e-4)
+    p.add_argument("--weight-decay", type=float_above(0.0, inclusive=True), default=0.01)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--save-every", type=int, default=500)
+    p.add_argument("--save-every", type=int_in(1), default=500)
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch's default)")
-    p.add_argument("--stop-after", type=int, help="train this many steps now, then save (resume later)")
+    p.add_argument("--threads", type=int_in(0), default=0, help="torch CPU threads (0 = torch's default)")
+    p.add_argument("--stop-after", type=int_in(1), help="train this many steps now, then save (resume later)")
     a = p.parse_args(argv)
-    if a.batch_size < 1 or a.stage1_steps < 0 or a.stage2_steps < 0 or not math.isfinite(a.lr):
-        raise UserError("bad training arguments")
     if not 0 <= a.stop_radius < 20:
         raise UserError("--stop-radius must be in [0, 20) m (the success radius)")
     if not 0 <= a.negatives <= 0.9:
