@@ -268,6 +268,13 @@ def collect(out_dir: Path, split: str, episodes: int, workers: int, noise: float
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise UserError(f"cannot create {out_dir}: {e.strerror}") from None
+    if checkpoint is not None:
+        from flightapp.freqnav.checkpoint import CheckpointError
+
+        try:  # here, once, rather than in every worker after the pool has started
+            _learner(checkpoint)
+        except CheckpointError as e:
+            raise UserError(f"--dagger: {e}") from None
     # Every k-th episode searches (a deterministic share, so a dataset is reproducible).
     jobs = [CollectJob(split, start_index + i, noise, beta, checkpoint, max_steps,
                        search=search_fraction > 0 and (i * search_fraction) % 1.0 + search_fraction > 1.0 - 1e-9,

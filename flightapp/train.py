@@ -330,7 +330,7 @@ def train(args: TrainArgs) -> Path:
     import torch
     import torch.distributed as dist
 
-    from flightapp.freqnav.checkpoint import load_checkpoint, save_checkpoint
+    from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from flightapp.freqnav.config import PRESETS
     from flightapp.freqnav.model import FreqNavModel
 
@@ -344,11 +344,18 @@ def train(args: TrainArgs) -> Path:
     data = ShardDataset(args.data, args.stop_radius_m, args.negatives, args.referents, args.stop_referents,
                         args.referent_contrast, args.colour_synonyms)
     out = args.out
+    try:  # now, not when stage 1 first saves
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create the checkpoint folder {out}: {e.strerror}") from None
     state_path = out / "train_state.json"
     new_names: set[str] = set()  # parameters --init's checkpoint lacks (they train at --new-lr)
     if args.resume and state_path.exists():
         state = json.loads(state_path.read_text())
-        model = load_checkpoint(out, verify_hash=False)
+        try:
+            model = load_checkpoint(out, verify_hash=False)
+        except CheckpointError as e:
+            raise UserError(f"--resume: {e}") from None
         new_names = set(state.get("new_params", []))
     else:
         state = {"stage": 1, "step": 0, "history": []}
@@ -387,7 +394,10 @@ def train(args: TrainArgs) -> Path:
             if args.size_altitude and narrower:
                 raise UserError(f"--size-altitude widens the size lexicon {args.init} already has: "
                                 "start from a checkpoint without it")
-            model = load_checkpoint(args.init, config_changes=changes or None)
+            try:
+                model = load_checkpoint(args.init, config_changes=changes or None)
+            except CheckpointError as e:
+                raise UserError(f"--init: {e}") from None
             if args.size_view_init:
                 from flightapp.freqnav.checkpoint import read_meta
                 from flightapp.size_view_pretrain import load_size_view

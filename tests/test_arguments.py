@@ -54,6 +54,14 @@ def test_an_output_file_that_cannot_be_written_is_refused_before_the_run(
     assert "argument --json: " in _refused([*command, "--json", str(tmp_path)], capsys)  # a folder
 
 
+def test_a_repaired_log_that_cannot_be_written_is_refused_before_reading(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    not_a_folder = tmp_path / "notes.txt"
+    not_a_folder.write_text("a file, not a folder")
+    err = _refused(["log", "repair", str(tmp_path / "flight.mcap"), "-o", str(not_a_folder / "x.mcap")], capsys)
+    assert "argument -o/--output: cannot make the folder of" in err
+
+
 def test_an_output_file_in_a_new_folder_is_written_and_an_existing_one_is_kept_until_the_end(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "new" / "deeper" / "eval.json"
