@@ -339,7 +339,8 @@ def main(argv: list[str]) -> int:
                    help="wide: the seen words and many more; broad: wide and ~60 more categories (training "
                         "only; none held out)")
     p.add_argument("--episodes", type=int, default=400)
-    p.add_argument("--start-index", type=int_in(0), default=0, help="first episode index (to extend a dataset)")
+    p.add_argument("--start-index", type=int_in(0), default=0,
+                   help="first episode index (to extend a dataset)")
     p.add_argument("--workers", type=int_in(1), default=2)
     p.add_argument("--noise", type=float, default=0.3, help="probability of a perturbed executed action")
     p.add_argument("--dagger", metavar="CHECKPOINT", help="execute this learner's actions (DAgger)")

@@ -228,7 +228,8 @@ def main(argv: list[str]) -> int:
                         "object (flightapp mission's default); learned: where the learned verifier sees it; "
                         "none (default here): the policy's own stop, "
                         "as the policies are compared")
-    p.add_argument("--json", metavar="FILE", type=output_file, help="write rows (and per-episode details) as JSON")
+    p.add_argument("--json", metavar="FILE", type=output_file,
+                   help="write rows (and per-episode details) as JSON")
     args = p.parse_args(argv)
     try:
         Thresholds(stop_threshold=args.stop_threshold)

@@ -17,7 +17,8 @@ def main(argv: list[str]) -> int:
     info.add_argument("--json", action="store_true")
     rep = sub.add_parser("repair", help="rewrite a truncated log (killed process) as an indexed, finalised file")
     rep.add_argument("file")
-    rep.add_argument("-o", "--output", type=output_file, help="output path (default FILE with .repaired.mcap)")
+    rep.add_argument("-o", "--output", type=output_file,
+                     help="output path (default FILE with .repaired.mcap)")
     args = p.parse_args(argv)
 
     from flightapp.mcap_read import NotMcapError, inspect, repair

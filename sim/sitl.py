@@ -203,10 +203,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", type=Path, default=None, help="scenario file (start pose, home, faults)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time multiplier (default 1)")
     p.add_argument("--host", default="127.0.0.1", help="host MAVSDK listens on (default 127.0.0.1)")
-    p.add_argument("--port", type=int_in(1, 65535), default=14540, help="UDP port MAVSDK listens on (default 14540)")
-    p.add_argument("--bind-port", type=int_in(0, 65535), default=18570, help="our UDP port (default 18570, 0 = any)")
-    p.add_argument("--qgc-port", type=int_in(0, 65535), default=14550, help="UDP port for QGroundControl (0 = off)")
-    p.add_argument("--control-port", type=int_in(0, 65535), default=14600, help="TCP pilot/control port (0 = any)")
+    p.add_argument("--port", type=int_in(1, 65535), default=14540,
+                   help="UDP port MAVSDK listens on (default 14540)")
+    p.add_argument("--bind-port", type=int_in(0, 65535), default=18570,
+                   help="our UDP port (default 18570, 0 = any)")
+    p.add_argument("--qgc-port", type=int_in(0, 65535), default=14550,
+                   help="UDP port for QGroundControl (0 = off)")
+    p.add_argument("--control-port", type=int_in(0, 65535), default=14600,
+                   help="TCP pilot/control port (0 = any)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-v", "--verbose", action="store_true")
     return p

@@ -31,7 +31,8 @@ def _refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["sim", "--qgc-port", "-1"], "argument --qgc-port: must be in 0..65535"),
     (["train", "--data", "nowhere", "--lr", "-1"], "argument --lr: must be a finite number > 0, got -1"),
     (["train", "--data", "nowhere", "--lr", "nan"], "argument --lr: must be a finite number > 0, got nan"),
-    (["train", "--data", "nowhere", "--weight-decay", "-0.1"], "argument --weight-decay: must be a finite number >= 0"),
+    (["train", "--data", "nowhere", "--weight-decay", "-0.1"],
+     "argument --weight-decay: must be a finite number >= 0"),
     (["train", "--data", "nowhere", "--save-every", "0"], "argument --save-every: must be >= 1"),
     (["train", "--data", "nowhere", "--threads", "-1"], "argument --threads: must be >= 0"),
     (["train", "--data", "nowhere", "--batch-size", "0"], "argument --batch-size: must be >= 1"),
@@ -54,11 +55,12 @@ def test_an_output_file_that_cannot_be_written_is_refused_before_the_run(
     assert "argument --json: " in _refused([*command, "--json", str(tmp_path)], capsys)  # a folder
 
 
-def test_a_repaired_log_that_cannot_be_written_is_refused_before_reading(tmp_path: Path,
-                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_repaired_log_that_cannot_be_written_is_refused_before_reading(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     not_a_folder = tmp_path / "notes.txt"
     not_a_folder.write_text("a file, not a folder")
-    err = _refused(["log", "repair", str(tmp_path / "flight.mcap"), "-o", str(not_a_folder / "x.mcap")], capsys)
+    argv = ["log", "repair", str(tmp_path / "flight.mcap"), "-o", str(not_a_folder / "x.mcap")]
+    err = _refused(argv, capsys)
     assert "argument -o/--output: cannot make the folder of" in err
 
 

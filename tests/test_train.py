@@ -52,14 +52,17 @@ def test_a_missing_init_or_dagger_checkpoint_or_an_out_that_is_a_file_is_one_lin
     from tests.test_mission_cli import assert_one_line_error, flightapp
 
     nowhere = str(tmp_path / "no-checkpoint")
-    assert_one_line_error(flightapp("train", "--data", str(dataset), "--init", nowhere, "--out", str(tmp_path / "run")),
+    run = str(tmp_path / "run")
+    assert_one_line_error(flightapp("train", "--data", str(dataset), "--init", nowhere, "--out", run),
                           "--init: checkpoint", "no such directory")
     a_file = tmp_path / "notes.txt"
     a_file.write_text("not a folder")
-    assert_one_line_error(flightapp("train", "--data", str(dataset), "--out", str(a_file), "--stage1-steps", "1",
-                                    "--stage2-steps", "1"), "cannot create the checkpoint folder")
-    assert_one_line_error(flightapp("collect", "--episodes", "1", "--start-index", "5000", "--dagger", nowhere,
-                                    "--out", str(tmp_path / "d")), "--dagger: checkpoint", "no such directory")
+    assert_one_line_error(flightapp("train", "--data", str(dataset), "--out", str(a_file),
+                                    "--stage1-steps", "1", "--stage2-steps", "1"),
+                          "cannot create the checkpoint folder")
+    assert_one_line_error(flightapp("collect", "--episodes", "1", "--start-index", "5000", "--dagger",
+                                    nowhere, "--out", str(tmp_path / "d")),
+                          "--dagger: checkpoint", "no such directory")
     assert not list((tmp_path / "d").glob("shard-*.npz"))
 
 
