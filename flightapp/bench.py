@@ -14,11 +14,10 @@ def main(argv: list[str]) -> int:
     p.add_argument("what", choices=["camera", "policy", "remote"], help="which benchmark")
     p.add_argument("--json", metavar="FILE", type=output_file, help="also write the results as JSON")
     p.add_argument("--frames", type=int_in(1), default=400, help="camera: frames per view")
-    p.add_argument("--steps", type=int, default=20, help="policy/remote: timed steps per configuration")
-    p.add_argument("--vehicles", type=int, default=4, help="remote: concurrent vehicles for the throughput run")
+    p.add_argument("--steps", type=int_in(1), default=20, help="policy/remote: timed steps per configuration")
+    p.add_argument("--vehicles", type=int_in(1), default=4,
+                   help="remote: concurrent vehicles for the throughput run")
     args = p.parse_args(argv)
-    if args.steps < 1 or args.vehicles < 1:
-        raise UserError("--steps and --vehicles must be >= 1")
     if args.what == "camera":
         from sim.camera_bench import bench_camera
 

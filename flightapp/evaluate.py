@@ -214,7 +214,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--start-index", type=int, default=0,
                    help="first episode (default 0; the README's tables use episodes 0..N-1)")
     p.add_argument("--policy", action="append", help=f"repeatable; default: {' '.join(DEFAULT_POLICIES)}")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int_in(1), default=2)
     p.add_argument("--max-steps", type=int_in(1), default=200, help="horizon per episode (TravelUAV: 200)")
     p.add_argument("--checkpoint", help="FreqNav checkpoint directory (default: the shipped one)")
     p.add_argument("--prior", default="benchmark", choices=PRIOR_MODES,
@@ -237,8 +237,6 @@ def main(argv: list[str]) -> int:
         raise UserError(f"--stop-threshold: {e}") from None
     if args.episodes < 1 or args.start_index < 0 or args.start_index + args.episodes > MAX_EVAL_EPISODES:
         raise UserError(f"--episodes >= 1 and --start-index >= 0, within the first {MAX_EVAL_EPISODES} episodes")
-    if args.workers < 1:
-        raise UserError("--workers must be >= 1")
     policies = args.policy or list(DEFAULT_POLICIES)
     from flightapp.policies import policy_names
 

@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from flightapp import wire
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in
 from flightapp.errors import UserError
 from flightapp.net import is_loopback
 from flightapp.policy import Observation, PolicyResult
@@ -380,23 +380,19 @@ def main(argv: list[str]) -> int:
     p = ArgumentParser(prog="flightapp serve", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; others need --token)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT)
+    p.add_argument("--port", type=int_in(0, 65535), default=DEFAULT_PORT)
     p.add_argument("--policy", default="freqnav",
                    help="freqnav (default), freqnav-unrouted, freqnav-assisted, baseline, random, fixed")
     p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the shipped one)")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--token", help="shared token the vehicles must present (required off loopback)")
-    p.add_argument("--max-batch", type=int, default=8)
+    p.add_argument("--max-batch", type=int_in(1), default=8)
     a = p.parse_args(argv)
-    if not 0 <= a.port <= 65535:
-        raise UserError(f"--port {a.port} is not a port number")
     if a.device == "cuda":
         import torch
 
         if not torch.cuda.is_available():
             raise UserError("--device cuda: no CUDA device here")
-    if a.max_batch < 1:
-        raise UserError("--max-batch must be >= 1")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     config = ServerConfig(a.host, a.port, a.token, max_batch=a.max_batch)
     if not is_loopback(a.host) and not a.token:

@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from flightapp.arguments import ArgumentParser, int_in
+from flightapp.arguments import ArgumentParser, float_above, int_in
 from flightapp.errors import UserError
 
 if TYPE_CHECKING:
@@ -268,20 +268,19 @@ def main(argv: list[str]) -> int:
     p.add_argument("--out", default="runs/size-view.safetensors")
     p.add_argument("--split", default="seen", choices=("seen", "wide", "broad"),
                    help="training split whose worlds (ground styles, categories, colours) are rendered")
-    p.add_argument("--worlds", type=int, default=3000,
+    p.add_argument("--worlds", type=int_in(1), default=3000,
                    help="worlds to render for training (about 9 objects each)")
-    p.add_argument("--test-worlds", type=int, default=300, help="held-out worlds for the printed accuracy")
+    p.add_argument("--test-worlds", type=int_in(1), default=300,
+                   help="held-out worlds for the printed accuracy")
     p.add_argument("--randomize", action="store_true",
                    help="recolour each training world's ground, as collect --randomize does (the held-out "
                         "worlds keep their styles' own)")
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch-size", type=int, default=32, help="views per step (each asked three times)")
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--steps", type=int_in(1), default=3000)
+    p.add_argument("--batch-size", type=int_in(1), default=32, help="views per step (each asked three times)")
+    p.add_argument("--lr", type=float_above(0.0), default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int_in(0), default=0, help="torch CPU threads (0 = torch's default)")
     a = p.parse_args(argv)
-    if min(a.worlds, a.test_worlds, a.steps, a.batch_size) < 1 or not (math.isfinite(a.lr) and a.lr > 0):
-        raise UserError("--worlds, --test-worlds, --steps, --batch-size and --lr must be positive")
     import torch
 
     from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, read_meta

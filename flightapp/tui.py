@@ -26,7 +26,7 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Footer, Header, RichLog, Static
 
-from flightapp.arguments import ArgumentParser
+from flightapp.arguments import ArgumentParser, int_in
 from flightapp.monitor_link import DEFAULT_PORT, MonitorClient, _ImageCache, build_snapshot, decode_thumbnail
 
 __all__ = [
@@ -393,12 +393,9 @@ def monitor_main(argv: list[str]) -> int:
         prog="flightapp monitor",
         description="attach the dashboard to a running mission (started with a monitor port) over loopback",
     )
-    p.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"monitor port (default {DEFAULT_PORT})")
+    p.add_argument("--port", type=int_in(1, 65535), default=DEFAULT_PORT,
+                   help=f"monitor port (default {DEFAULT_PORT})")
     args = p.parse_args(argv)
-    if not 0 < args.port < 65536:
-        from flightapp.errors import UserError
-
-        raise UserError(f"--port must be 1..65535, got {args.port}")
     import socket
 
     try:

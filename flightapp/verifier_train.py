@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightapp.arguments import ArgumentParser, int_in
+from flightapp.arguments import ArgumentParser, float_above, int_in
 from flightapp.errors import UserError
 from sim.world import WorldObject
 
@@ -362,23 +362,21 @@ def main(argv: list[str]) -> int:
 
     p = ArgumentParser(prog="flightapp train-verifier", description=__doc__)
     p.add_argument("--out", default="runs/verifier", help="checkpoint directory")
-    p.add_argument("--worlds", type=int, default=3000,
+    p.add_argument("--worlds", type=int_in(1), default=3000,
                    help="training worlds (about 13 views each; 3000, with 5000 steps, made the shipped one)")
-    p.add_argument("--test-worlds", type=int, default=300)
+    p.add_argument("--test-worlds", type=int_in(1), default=300)
     p.add_argument("--splits", nargs="+", default=["seen", "broad"], choices=("seen", "wide", "broad"),
                    help="training splits, taken in turn (broad's other categories teach 'other')")
     p.add_argument("--randomize", action="store_true", help="recolour each training world's ground")
     p.add_argument("--attributes-for", metavar="DIR",
                    help="fit only the attribute head, on DIR's frozen verifier (held out: unseen-object)")
-    p.add_argument("--steps", type=int, default=5000)
-    p.add_argument("--batch-size", type=int, default=64,
+    p.add_argument("--steps", type=int_in(1), default=5000)
+    p.add_argument("--batch-size", type=int_in(1), default=64,
                    help="the classifier's (the attribute head fits batches of 256)")
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float_above(0.0), default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int_in(0), default=0, help="torch CPU threads (0 = torch's default)")
     a = p.parse_args(argv)
-    if min(a.worlds, a.test_worlds, a.steps, a.batch_size) < 1 or not (math.isfinite(a.lr) and a.lr > 0):
-        raise UserError("--worlds, --test-worlds, --steps, --batch-size and --lr must be positive")
     import torch
 
     if a.threads:

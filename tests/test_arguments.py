@@ -37,6 +37,12 @@ def _refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["train", "--data", "nowhere", "--threads", "-1"], "argument --threads: must be >= 0"),
     (["train", "--data", "nowhere", "--batch-size", "0"], "argument --batch-size: must be >= 1"),
     (["train-verifier", "--threads", "-2"], "argument --threads: must be >= 0"),
+    (["train-verifier", "--lr", "0"], "argument --lr: must be a finite number > 0, got 0"),
+    (["pretrain-size-view", "--worlds", "0"], "argument --worlds: must be >= 1, got 0"),
+    (["eval", "--episodes", "1", "--workers", "0"], "argument --workers: must be >= 1, got 0"),
+    (["bench", "remote", "--vehicles", "0"], "argument --vehicles: must be >= 1, got 0"),
+    (["serve", "--max-batch", "0"], "argument --max-batch: must be >= 1, got 0"),
+    (["monitor", "--port", "0"], "argument --port: must be in 1..65535, got 0"),
 ])
 def test_an_out_of_range_argument_is_one_line_naming_it(argv: list[str], says: str,
                                                          capsys: pytest.CaptureFixture[str]) -> None:

@@ -310,7 +310,7 @@ def test_reconnects_with_backoff_when_the_server_returns() -> None:
     (["--host", "0.0.0.0"], "needs a shared token"),
     (["--checkpoint", "/nonexistent/ckpt"], "no such directory"),
     (["--policy", "oracle"], "cannot be served"),
-    (["--port", "70000"], "not a port"),
+    (["--port", "70000"], "argument --port: must be in 0..65535, got 70000"),
 ])
 def test_serve_bad_input_is_one_line_and_exit_2(args: list[str], message: str) -> None:
     import subprocess

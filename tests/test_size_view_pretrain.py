@@ -128,9 +128,11 @@ def test_a_saved_size_view_loads_frozen_and_refuses_a_mismatch(tmp_path: Path) -
 
 
 def test_cli_bad_input_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
-    assert cli_main(["pretrain-size-view", "--steps", "0"]) == 2
+    with pytest.raises(SystemExit) as exc:  # out of range: the parser's one line, exit 2
+        cli_main(["pretrain-size-view", "--steps", "0"])
+    assert exc.value.code == 2
     assert cli_main(["train", "--size-view-init", "x.safetensors", "--data", "nowhere"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and "must be positive" in err[0] and "add the --init" in err[1]
+    assert len(err) == 2 and "argument --steps: must be >= 1, got 0" in err[0] and "add the --init" in err[1]
     with pytest.raises(UserError, match="add the --init"):  # the API refuses it too, not only the CLI
         train(TrainArgs(data=Path("nowhere"), out=Path("nowhere"), size_view_init=Path("x.safetensors")))
