@@ -19,5 +19,9 @@ $(VENV)/.installed: pyproject.toml
 mission: setup
 	$(BIN)/flightapp mission "land on the red truck"
 
+# Two workers: one flies the real-time MAVLink tests (tests/conftest.py groups them), the other runs the
+# lockstep and training tests beside it; TEST_WORKERS=0 runs everything in this one process.
+TEST_WORKERS ?= 2
+
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
