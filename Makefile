@@ -20,8 +20,9 @@ mission: setup
 	$(BIN)/flightapp mission "land on the red truck"
 
 # Two workers: one flies the real-time MAVLink tests (tests/conftest.py groups them), the other runs the
-# lockstep and training tests beside it; TEST_WORKERS=0 runs everything in this one process.
+# lockstep and training tests beside it; TEST_WORKERS=0 runs everything in this one process. The ten
+# slowest tests are listed at the end, to keep an eye on the suite's time.
 TEST_WORKERS ?= 2
 
 test: setup
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=10
