@@ -19,10 +19,11 @@ $(VENV)/.installed: pyproject.toml
 mission: setup
 	$(BIN)/flightapp mission "land on the red truck"
 
-# Two workers: one flies the real-time MAVLink tests (tests/conftest.py groups them), the other runs the
-# lockstep and training tests beside it; TEST_WORKERS=0 runs everything in this one process. The ten
-# slowest tests are listed at the end, to keep an eye on the suite's time.
-TEST_WORKERS ?= 2
+# Two workers where there are two cores: one flies the real-time MAVLink tests (tests/conftest.py groups
+# them), the other runs the lockstep and training tests beside it; on one core (or TEST_WORKERS=0)
+# everything runs in this one process, so nothing competes with the real-time flights. The ten slowest
+# tests are listed at the end, to keep an eye on the suite's time.
+TEST_WORKERS ?= $(shell [ "$$(nproc 2>/dev/null || echo 1)" -ge 2 ] && echo 2 || echo 0)
 
 test: setup
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=10
