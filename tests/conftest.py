@@ -8,14 +8,14 @@ from collections.abc import Callable
 
 import pytest
 
-from flightapp.workers import THREADS_ENV
+from flightapp.workers import THREADS_ENV, share_cores
 
 # Under pytest-xdist every worker is a process of its own: torch on every core in each of them slows all of
 # them down many times over (flightapp/workers.py), so each worker, and every flightapp it starts, gets its
-# share of the cores.
+# share of the cores, as an eval worker does.
 _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _WORKERS > 1:
-    os.environ.setdefault(THREADS_ENV, str(max(1, (os.cpu_count() or 1) // _WORKERS)))
+    share_cores(_WORKERS)
     os.environ.setdefault("OMP_NUM_THREADS", os.environ[THREADS_ENV])  # torch's default in subprocesses
     import torch
 
