@@ -11,7 +11,7 @@ policy stopping, is dropped and remembered, and the search pattern resumes where
 
 The same tracker serves a policy stuck over an object the landing check keeps refusing (with an
 area given or not): the refused spots are remembered like dropped leads, and the surest place the
-mask sees the named object away from them becomes the lead (flightapp/runner.py).
+mask sees the named object away from them becomes the lead (flightapp/flight/runner.py).
 """
 
 from __future__ import annotations

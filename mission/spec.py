@@ -11,7 +11,7 @@ Loaded from / saved to TOML::
     east_m = -40.0
     radius_m = 30.0
 
-    [envelope]                      # flightapp.envelope.EnvelopeLimits fields
+    [envelope]                      # mission.envelope.EnvelopeLimits fields
     [timeouts]                      # Timeouts fields
     [thresholds]                    # Thresholds fields
 
@@ -31,7 +31,7 @@ from typing import Any
 
 import tomli_w
 
-from flightapp.envelope import EnvelopeLimits
+from mission.envelope import EnvelopeLimits
 from mission.state_machine import AbortAction, StateMachineConfig
 
 

@@ -8,10 +8,10 @@ from collections.abc import Callable
 
 import pytest
 
-from flightapp.workers import THREADS_ENV, share_cores
+from flightapp.common.workers import THREADS_ENV, share_cores
 
 # Under pytest-xdist every worker is a process of its own: torch on every core in each of them slows all of
-# them down many times over (flightapp/workers.py), so each worker, and every flightapp it starts, gets its
+# them down many times over (flightapp/common/workers.py), so each worker, and every flightapp it starts, gets its
 # share of the cores, as an eval worker does.
 _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _WORKERS > 1:

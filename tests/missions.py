@@ -7,7 +7,7 @@ import io
 import json
 from pathlib import Path
 
-from flightapp import mission_cli
+from flightapp.cli import mission as mission_cli
 
 
 def fly(log_dir: Path, *extra: str) -> tuple[dict, Path]:

@@ -6,7 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-from flightapp.cli import main
+
+from flightapp.cli.main import main
 
 
 def _refused(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:

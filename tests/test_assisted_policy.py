@@ -1,4 +1,4 @@
-"""FreqNav with the baseline's search (flightapp/assisted_policy.py), in the simulator and scripted."""
+"""FreqNav with the baseline's search (flightapp/policies/assisted/policy.py), in the simulator and scripted."""
 
 from __future__ import annotations
 
@@ -12,21 +12,21 @@ from pathlib import Path
 
 import numpy as np
 
-from flightapp import mission_cli
-from flightapp.assisted_policy import (
+from flightapp.cli import mission as mission_cli
+from flightapp.flight.runner import MissionRunner, RunnerConfig
+from flightapp.logs.reader import read_messages
+from flightapp.logs.writer import FlightLog
+from flightapp.policies.assisted.policy import (
     DESCENT_HANDOVER_ALT_M,
     HANDOVER_PATIENCE,
     STUCK_STOPS,
     SearchAssistedPolicy,
 )
-from flightapp.cameras import SimCameraSource
-from flightapp.inprocess_vehicle import InProcessVehicle
-from flightapp.landing_check import make_landing_check
-from flightapp.mcap_log import FlightLog
-from flightapp.mcap_read import read_messages
-from flightapp.policies import make_policy
-from flightapp.policy import Observation, PolicyResult
-from flightapp.runner import MissionRunner, RunnerConfig
+from flightapp.policies.landing.checks import make_landing_check
+from flightapp.policies.protocol import Observation, PolicyResult
+from flightapp.policies.registry import make_policy
+from flightapp.sitl.camera import SimCameraSource
+from flightapp.sitl.inprocess_vehicle import InProcessVehicle
 from mission.action import Waypoint
 from mission.spec import MissionSpec, RoughTarget, Timeouts, direction_prior
 from sim.scenario import default_scenario

@@ -10,14 +10,14 @@ import math
 import numpy as np
 import pytest
 
-from flightapp.baseline_policy import (
+from flightapp.policies.baseline.policy import (
     ColourBaselinePolicy,
     colour_masks,
     detect_down,
     detect_front,
     parse_compass,
 )
-from flightapp.policy import Observation
+from flightapp.policies.protocol import Observation
 from mission.spec import DirectionPrior
 from sim.camera import CameraRig, euler_to_quat
 from sim.world import COLOURS, World, WorldObject, generate_world
@@ -153,7 +153,7 @@ def test_compass_word_in_instruction() -> None:
 
 
 def test_closed_loop_default_scenario_lands_on_red_truck(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from flightapp.mission_cli import main
+    from flightapp.cli.mission import main
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from flightapp.camera_health import CameraHealth
+from flightapp.flight.camera_health import CameraHealth
 
 RNG = np.random.default_rng(0)
 

@@ -8,7 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightapp.envelope import (
+from mission.action import Waypoint
+from mission.envelope import (
     EnvelopeConfigError,
     EnvelopeContext,
     EnvelopeLimits,
@@ -17,7 +18,6 @@ from flightapp.envelope import (
     check,
     load_limits,
 )
-from mission.action import Waypoint
 
 LIM = EnvelopeLimits()
 TOL = 1e-6
@@ -244,7 +244,7 @@ def test_any_non_finite_component_is_hard(vals, c):
 def test_a_jumping_position_estimate_is_a_hard_violation() -> None:
     from dataclasses import replace as _replace
 
-    from flightapp.envelope import EnvelopeContext, EnvelopeLimits, Setpoint, check
+    from mission.envelope import EnvelopeContext, EnvelopeLimits, Setpoint, check
 
     ctx = EnvelopeContext((10.0, 0.0, -20.0), (0.0, 0.0, 0.0), 0.0, 20.0, 30.0, 0.9)
     limits = EnvelopeLimits()
@@ -255,7 +255,7 @@ def test_a_jumping_position_estimate_is_a_hard_violation() -> None:
 
 
 def test_falling_faster_than_any_command_is_a_loss_of_control() -> None:
-    from flightapp.envelope import EnvelopeContext, EnvelopeLimits, Setpoint, check
+    from mission.envelope import EnvelopeContext, EnvelopeLimits, Setpoint, check
 
     limits = EnvelopeLimits()
     ok = EnvelopeContext((0.0, 0.0, -20.0), (0.0, 0.0, 1.5), 0.0, 20.0, 30.0, 0.9)

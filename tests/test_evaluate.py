@@ -40,7 +40,7 @@ def test_eval_bad_arguments_are_one_line_errors() -> None:
 
 
 def test_eval_start_index_flies_the_later_episodes(tmp_path: Path) -> None:
-    from flightapp.evaluate import episode_scenario
+    from flightapp.sitl.episodes import episode_scenario
 
     out = tmp_path / "eval.json"
     proc = flightapp("eval", "--split", "unseen-map", "--episodes", "2", "--start-index", "5", "--policy", "fixed",

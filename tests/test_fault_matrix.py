@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from flightapp.fault_matrix import CASES, FaultCase, format_table, run_case
+from flightapp.evaluation.fault_matrix import CASES, FaultCase, format_table, run_case
 
 LOCKSTEP = [c for c in CASES if not c.mavlink]
 MAVLINK = [c for c in CASES if c.mavlink]
@@ -49,8 +49,8 @@ def test_the_matrix_covers_every_fault_the_issue_names() -> None:
 def test_faults_cli_prints_the_table_and_rejects_unknown_faults(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     import json
 
-    from flightapp.errors import UserError
-    from flightapp.fault_matrix import main
+    from flightapp.common.errors import UserError
+    from flightapp.evaluation.fault_matrix import main
 
     with pytest.raises(UserError, match="unknown fault"):
         main(["--only", "meteor_strike"])

@@ -12,7 +12,7 @@ import torch
 from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from flightapp.freqnav.config import tiny
 from flightapp.freqnav.model import FreqNavModel
-from flightapp.policy import Observation
+from flightapp.policies.protocol import Observation
 from mission.action import DEFAULT_ACTION_SPEC as SPEC
 from mission.spec import DirectionPrior
 
@@ -194,7 +194,7 @@ def test_policy_protocol(trained) -> None:
 
 
 def test_bench_keys() -> None:
-    from flightapp.freqnav.bench import bench_policy
+    from flightapp.evaluation.bench_policy import bench_policy
 
     out = bench_policy(configs=("tiny",), steps=2, warmup=0, print_fn=None)
     t = out["configs"]["tiny"]

@@ -8,14 +8,20 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
-from flightapp.cameras import SimCameraSource
-from flightapp.inprocess_vehicle import InProcessVehicle
-from flightapp.landing_check import DEFAULT_VERIFIER, LandingCheck, LearnedLandingCheck, make_landing_check
-from flightapp.mcap_log import FlightLog
-from flightapp.mcap_read import read_messages
-from flightapp.policy import Observation, PolicyResult
-from flightapp.runner import MissionResult, MissionRunner, RunnerConfig
-from flightapp.verifier import Verifier, load_verifier, save_verifier
+
+from flightapp.flight.runner import MissionResult, MissionRunner, RunnerConfig
+from flightapp.logs.reader import read_messages
+from flightapp.logs.writer import FlightLog
+from flightapp.policies.landing.checks import (
+    DEFAULT_VERIFIER,
+    LandingCheck,
+    LearnedLandingCheck,
+    make_landing_check,
+)
+from flightapp.policies.landing.verifier import Verifier, load_verifier, save_verifier
+from flightapp.policies.protocol import Observation, PolicyResult
+from flightapp.sitl.camera import SimCameraSource
+from flightapp.sitl.inprocess_vehicle import InProcessVehicle
 from mission.action import Waypoint
 from mission.leads import Sighting
 from mission.spec import MissionSpec, Timeouts
@@ -174,7 +180,7 @@ def test_after_refused_stops_with_nothing_confirmed_the_policy_is_sent_where_its
     assert f"following a sighting of the target at ({truck.north:.0f}, {truck.east:.0f}) m" in events
     _assert_landed_on(result, truck, 8.0)
     # the flight review counts the lead among the landing check's events
-    from flightapp.review import format_summary, summarise
+    from flightapp.logs.review import format_summary, summarise
 
     (log,) = tmp_path.glob("*-check-learned*.mcap")
     check = summarise(log)["landing_check"]
@@ -232,7 +238,7 @@ def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_l
 
 
 def test_the_flight_review_lists_the_refused_stops_and_what_the_check_saw(tmp_path: Path) -> None:
-    from flightapp.review import format_summary, summarise
+    from flightapp.logs.review import format_summary, summarise
 
     car = next(o for o in default_scenario().world().objects if o.category == "car" and o.colour == "red")
     result, events = _fly_to((car.north, car.east), "learned", tmp_path, max_steps=70)

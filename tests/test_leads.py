@@ -7,8 +7,14 @@ import math
 import numpy as np
 
 from flightapp.freqnav.sighting import mask_sighting, mask_sightings
-from mission.leads import (LEAD_OVERHEAD_STEPS, LEAD_PATIENCE_STEPS, REJECTED_M, SIGHT_PROB, LeadTracker,
-                           Sighting)
+from mission.leads import (
+    LEAD_OVERHEAD_STEPS,
+    LEAD_PATIENCE_STEPS,
+    REJECTED_M,
+    SIGHT_PROB,
+    LeadTracker,
+    Sighting,
+)
 from sim.camera import DOWN_CAMERA, FRONT_CAMERA
 
 

@@ -1,4 +1,4 @@
-"""The colour lexicon (flightapp/freqnav/lexicon.py) and the tiny backbone's use of it."""
+"""The colour lexicon (flightapp/lexicon/colours.py) and the tiny backbone's use of it."""
 
 from __future__ import annotations
 
@@ -7,8 +7,14 @@ import pytest
 import torch
 
 from flightapp.freqnav.config import tiny
-from flightapp.freqnav.lexicon import LEXICON_RGB, colour_features, colour_word, look_alike_names, rename_colour
 from flightapp.freqnav.model import FreqNavModel
+from flightapp.lexicon.colours import (
+    LEXICON_RGB,
+    colour_features,
+    colour_word,
+    look_alike_names,
+    rename_colour,
+)
 from sim.scenario import HELD_OUT_COLOURS, parse_target
 from sim.world import ALL_COLOURS
 

@@ -17,8 +17,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from flightapp.mcap_log import FlightLog, LogError, Topics, encode_jpeg, ned_to_enu, slugify
-from flightapp.mcap_read import NotMcapError, inspect, read_messages, repair
+from flightapp.common.jpeg import encode_jpeg
+from flightapp.logs.reader import NotMcapError, inspect, read_messages, repair
+from flightapp.logs.writer import FlightLog, LogError, Topics, ned_to_enu, slugify
 
 T0 = 1_700_000_000_000_000_000  # fixed epoch ns so assertions are exact
 
@@ -180,7 +181,8 @@ _CHILD = r"""
 import sys, time
 import numpy as np
 sys.path.insert(0, sys.argv[2])
-from flightapp.mcap_log import FlightLog, encode_jpeg
+from flightapp.common.jpeg import encode_jpeg
+from flightapp.logs.writer import FlightLog
 log = FlightLog.open(sys.argv[1], "killed flight")
 print(log.path, flush=True)
 rng = np.random.default_rng(0)
@@ -269,7 +271,7 @@ def test_unwritable_log_dir(tmp_path: Path) -> None:
 
 
 def test_slow_topics_reach_disk_within_max_chunk_age(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from flightapp import mcap_log
+    from flightapp.logs import writer as mcap_log
 
     monkeypatch.setattr(mcap_log, "MAX_CHUNK_AGE_S", 0.05)
     log = _open(tmp_path)
@@ -299,7 +301,7 @@ def test_log_info_into_a_reader_that_stops_early_is_no_error(tmp_path: Path) -> 
     # `flightapp log info FILE | head -1`: the reader closes the pipe before the tool has written.
     with _open(tmp_path) as log:
         log.json("/mission/spec", {"instruction": "land on the red truck"})
-    proc = subprocess.Popen([sys.executable, "-m", "flightapp.cli", "log", "info", str(log.path)],
+    proc = subprocess.Popen([sys.executable, "-m", "flightapp.cli.main", "log", "info", str(log.path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=Path(__file__).resolve().parents[1])
     assert proc.stdout is not None and proc.stderr is not None

@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from flightapp.mcap_read import inspect, read_messages
+from flightapp.logs.reader import inspect, read_messages
 from sim.scenario import SCENARIO_DIR
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def flightapp(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "flightapp.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "flightapp.cli.main", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
@@ -147,8 +147,8 @@ def test_missing_or_corrupt_checkpoint(tmp_path: Path) -> None:
 def test_a_policy_landing_where_the_known_world_has_no_such_target_is_no_success() -> None:
     import numpy as np
 
-    from flightapp.mission_cli import Target, outcome_dict
-    from flightapp.runner import MissionResult
+    from flightapp.cli.mission import Target, outcome_dict
+    from flightapp.flight.runner import MissionResult
     from mission.spec import MissionSpec
     from mission.state_machine import MissionOutcome, Phase
 

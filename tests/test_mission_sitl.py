@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from flightapp.mcap_read import inspect, read_messages, repair
+from flightapp.logs.reader import inspect, read_messages, repair
 from sim.control_port import ControlClient
 from sim.scenario import SCENARIO_DIR
 
@@ -41,7 +41,7 @@ class Sim:
 def sim(free_port) -> Iterator[Sim]:  # type: ignore[no-untyped-def]
     mav, ctl = free_port("udp"), free_port("tcp")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "flightapp.cli", "sim", "--scenario", str(SCENARIO_DIR / "red_truck.json"),
+        [sys.executable, "-m", "flightapp.cli.main", "sim", "--scenario", str(SCENARIO_DIR / "red_truck.json"),
          "--speed", str(SPEED), "--port", str(mav), "--bind-port", "0", "--qgc-port", "0",
          "--control-port", str(ctl)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
@@ -56,7 +56,7 @@ def sim(free_port) -> Iterator[Sim]:  # type: ignore[no-untyped-def]
 
 
 def mission(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "flightapp.cli", "mission", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "flightapp.cli.main", "mission", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
 
 

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from flightapp import wire
-from flightapp.errors import UserError
-from flightapp.policy import Observation, PolicyResult, PolicyUnavailable
-from flightapp.policy_server import PerSessionServed, PolicyServer, ServerConfig
-from flightapp.remote_policy import HandshakeError, RemotePolicy
+from flightapp.common.errors import UserError
+from flightapp.policies.protocol import Observation, PolicyResult, PolicyUnavailable
+from flightapp.serving import wire
+from flightapp.serving.client import HandshakeError, RemotePolicy
+from flightapp.serving.server import PerSessionServed, PolicyServer, ServerConfig
 from mission.action import Waypoint
 from mission.leads import Sighting
 from mission.spec import DirectionPrior
@@ -120,8 +120,8 @@ def test_round_trip_with_handshake_and_timing() -> None:
 
 def test_freqnav_served_matches_the_local_policy() -> None:
     from flightapp.freqnav.policy import load_policy
-    from flightapp.policies import SHIPPED_CHECKPOINTS
-    from flightapp.policy_server import FreqNavServed
+    from flightapp.policies.registry import SHIPPED_CHECKPOINTS
+    from flightapp.serving.server import FreqNavServed
 
     served = FreqNavServed(SHIPPED_CHECKPOINTS["freqnav"])
     local = load_policy(SHIPPED_CHECKPOINTS["freqnav"])
@@ -133,8 +133,8 @@ def test_freqnav_served_matches_the_local_policy() -> None:
         for step in range(3):
             o = obs(step)
             # the server sees the JPEG the wire carries: compare against the local policy on the same pixels
-            from flightapp.mcap_log import encode_jpeg
-            from flightapp.policy_server import _decode_jpeg
+            from flightapp.common.jpeg import encode_jpeg
+            from flightapp.serving.server import _decode_jpeg
 
             jo = Observation(**{**o.__dict__, "front": _decode_jpeg(encode_jpeg(o.front, 90), "f"),
                                 "down": _decode_jpeg(encode_jpeg(o.down, 90), "d")})
@@ -241,7 +241,7 @@ def test_bad_requests_are_rejected_while_another_vehicle_keeps_flying(caplog: py
 
 
 def _infer_fields(seq: int) -> dict[str, Any]:
-    from flightapp.mcap_log import encode_jpeg
+    from flightapp.common.jpeg import encode_jpeg
 
     img = np.zeros((224, 224, 3), np.uint8)
     return {"seq": seq, "capture_time_s": 1.0, "front_jpeg": encode_jpeg(img), "down_jpeg": encode_jpeg(img),
@@ -316,7 +316,7 @@ def test_serve_bad_input_is_one_line_and_exit_2(args: list[str], message: str) -
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "flightapp.cli", "serve", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "flightapp.cli.main", "serve", *args], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
@@ -325,7 +325,7 @@ def test_mission_refuses_to_fly_without_a_reachable_server(tmp_path) -> None:  #
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--lockstep",
+    proc = subprocess.run([sys.executable, "-m", "flightapp.cli.main", "mission", "land on the red truck", "--lockstep",
                            "--policy", "ws://127.0.0.1:1", "--log-dir", str(tmp_path)], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2 and "cannot reach the policy server" in proc.stderr, proc.stderr
@@ -338,7 +338,7 @@ def test_bench_remote_measures_both_paths(tmp_path) -> None:  # type: ignore[no-
     import sys
 
     out = tmp_path / "bench.json"
-    proc = subprocess.run([sys.executable, "-m", "flightapp.cli", "bench", "remote", "--steps", "3", "--vehicles", "2",
+    proc = subprocess.run([sys.executable, "-m", "flightapp.cli.main", "bench", "remote", "--steps", "3", "--vehicles", "2",
                            "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(out.read_text())
@@ -347,11 +347,11 @@ def test_bench_remote_measures_both_paths(tmp_path) -> None:  # type: ignore[no-
 
 
 def test_the_dashboard_shows_where_a_remote_step_went() -> None:
-    from flightapp.cameras import SimCameraSource
-    from flightapp.inprocess_vehicle import InProcessVehicle
-    from flightapp.monitor_link import build_snapshot
-    from flightapp.runner import MissionRunner
-    from flightapp.tui import policy_text
+    from flightapp.flight.runner import MissionRunner
+    from flightapp.logs.monitor_link import build_snapshot
+    from flightapp.logs.tui import policy_text
+    from flightapp.sitl.camera import SimCameraSource
+    from flightapp.sitl.inprocess_vehicle import InProcessVehicle
     from mission.spec import MissionSpec
     from sim.scenario import default_scenario
     from sim.vehicle import SimVehicle

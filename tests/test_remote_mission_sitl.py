@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightapp.mcap_read import inspect, read_messages
+from flightapp.logs.reader import inspect, read_messages
 
 pytestmark = [pytest.mark.sitl, pytest.mark.flaky(reruns=1)]
 
@@ -25,7 +25,7 @@ NO_PROXY = urllib.request.build_opener(urllib.request.ProxyHandler({}))
 
 
 def serve(port: int) -> subprocess.Popen[str]:
-    proc = subprocess.Popen([sys.executable, "-m", "flightapp.cli", "serve", "--policy", "baseline", "--port", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "flightapp.cli.main", "serve", "--policy", "baseline", "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
     line = proc.stdout.readline() if proc.stdout else ""
     assert line.startswith("serving baseline"), line + (proc.stderr.read() if proc.stderr else "")
@@ -50,7 +50,7 @@ def mission(port: int, log_dir: Path, yield_s: float | None = None) -> subproces
         spec = log_dir / "mission.toml"
         spec.write_text(f'instruction = "land on the red truck"\n[timeouts]\npolicy_yield_s = {yield_s}\n')
         extra = ["--mission", str(spec)]
-    return subprocess.Popen([sys.executable, "-m", "flightapp.cli", "mission", "land on the red truck", "--policy",
+    return subprocess.Popen([sys.executable, "-m", "flightapp.cli.main", "mission", "land on the red truck", "--policy",
                              f"ws://127.0.0.1:{port}", "--speed", "4", "--json", "--log-dir", str(log_dir), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=ENV)
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from flightapp import replay
-from flightapp.errors import UserError
-from flightapp.mcap_read import read_messages
+from flightapp.common.errors import UserError
+from flightapp.logs import replay
+from flightapp.logs.reader import read_messages
 from tests.missions import fly
 
 

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from flightapp import review
-from flightapp.errors import UserError
-from flightapp.mcap_read import read_messages
+from flightapp.common.errors import UserError
+from flightapp.logs import review
+from flightapp.logs.reader import read_messages
 from sim.scenario import SCENARIO_DIR
 from tests.missions import fly
 
@@ -150,7 +150,7 @@ def test_absent_target_mission(tmp_path: Path) -> None:
     assert s["reason"] == outcome["reason"]
     assert s["phases"][-1]["to"] == outcome["phase"]
     out = tmp_path / "absent.png"
-    from flightapp.review_plot import plot
+    from flightapp.logs.plot import plot
 
     plot(path, out)
     _png_size(out)

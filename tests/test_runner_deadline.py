@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightapp.cameras import SimCameraSource
-from flightapp.mavsdk_vehicle import MavsdkVehicle
-from flightapp.mcap_log import FlightLog
-from flightapp.mcap_read import read_messages
-from flightapp.policy import Observation, PolicyResult
-from flightapp.runner import MissionRunner
+from flightapp.flight.runner import MissionRunner
+from flightapp.flight.vehicles.mavsdk_vehicle import MavsdkVehicle
+from flightapp.logs.reader import read_messages
+from flightapp.logs.writer import FlightLog
+from flightapp.policies.protocol import Observation, PolicyResult
+from flightapp.sitl.camera import SimCameraSource
 from mission.action import Waypoint
 from mission.spec import MissionSpec, Timeouts
 from sim.scenario import default_scenario

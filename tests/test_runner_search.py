@@ -6,12 +6,12 @@ import asyncio
 import math
 from pathlib import Path
 
-from flightapp.cameras import SimCameraSource
-from flightapp.inprocess_vehicle import InProcessVehicle
-from flightapp.mcap_log import FlightLog
-from flightapp.mcap_read import read_messages
-from flightapp.policy import Observation, PolicyResult
-from flightapp.runner import MissionRunner, RunnerConfig
+from flightapp.flight.runner import MissionRunner, RunnerConfig
+from flightapp.logs.reader import read_messages
+from flightapp.logs.writer import FlightLog
+from flightapp.policies.protocol import Observation, PolicyResult
+from flightapp.sitl.camera import SimCameraSource
+from flightapp.sitl.inprocess_vehicle import InProcessVehicle
 from mission.action import Waypoint
 from mission.leads import LEAD_OVERHEAD_STEPS, Sighting
 from mission.search import POINT_SPACING_M, SEARCH_LANE_M

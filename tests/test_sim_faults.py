@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from flightapp.cameras import SimCameraSource
-from flightapp.sim_camera_client import SimPoseClient
+from flightapp.sitl.camera import SimCameraSource
+from flightapp.sitl.pose_client import SimPoseClient
 from sim.control_port import ControlClient, ControlPort
 from sim.dynamics import Environment
 from sim.faults import (

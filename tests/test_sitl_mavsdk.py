@@ -34,7 +34,7 @@ from sim.sitl import SitlConfig, SitlThread
 pytestmark = [pytest.mark.sitl, pytest.mark.flaky(reruns=1)]  # see tests/test_mission_sitl.py
 
 REPO = Path(__file__).resolve().parents[1]
-CLI = "import sys; from sim.sitl import cli_main; sys.exit(cli_main(sys.argv[1:]))"
+CLI = "import sys; from flightapp.cli.sim import main; sys.exit(main(sys.argv[1:]))"
 T = TypeVar("T")
 
 

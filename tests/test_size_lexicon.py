@@ -1,4 +1,4 @@
-"""The size lexicon (flightapp/freqnav/size_lexicon.py) and the tiny backbone's use of it."""
+"""The size lexicon (flightapp/lexicon/sizes.py) and the tiny backbone's use of it."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
+from flightapp.freqnav.backbones import magnify
 from flightapp.freqnav.config import tiny
 from flightapp.freqnav.model import FreqNavModel
-from flightapp.freqnav.backbones import magnify
-from flightapp.freqnav.size_lexicon import SIZES_M, size_features, size_word, view_zoom
+from flightapp.lexicon.sizes import SIZES_M, size_features, size_word, view_zoom
 from sim.scenario import _DIRECTION_TEMPLATES, _TEMPLATES, make_instruction
 from sim.world import ALL_CATEGORY_SIZES
 

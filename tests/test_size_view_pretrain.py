@@ -8,14 +8,21 @@ import numpy as np
 import pytest
 import torch
 
-from flightapp.cli import main as cli_main
+from flightapp.cli.main import main as cli_main
+from flightapp.common.errors import UserError
 from flightapp.freqnav.config import tiny
 from flightapp.freqnav.model import FreqNavModel
-from flightapp.freqnav.size_lexicon import size_word
-from flightapp.size_view_pretrain import (ObjectViews, load_size_view, match_logits, pretrain, question_rows,
-                                          render_object_views, save_size_view)
-from flightapp.errors import UserError
-from flightapp.train import TrainArgs, train
+from flightapp.lexicon.sizes import size_word
+from flightapp.training.size_view_pretrain import (
+    ObjectViews,
+    load_size_view,
+    match_logits,
+    pretrain,
+    question_rows,
+    render_object_views,
+    save_size_view,
+)
+from flightapp.training.train import TrainArgs, train
 from sim.scenario import HELD_OUT_CATEGORIES, HELD_OUT_COLOURS, SPLITS, parse_target
 
 

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from flightapp.envelope import EnvelopeLimits
+from mission.envelope import EnvelopeLimits
 from mission.spec import (
     MissionSpec,
     MissionSpecError,

@@ -1,4 +1,4 @@
-"""The per-step setpoint law (flightapp.runner.StepTrack): pure logic, no simulator."""
+"""The per-step setpoint law (flightapp.flight.runner.StepTrack): pure logic, no simulator."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 
-from flightapp.policy import Observation
-from flightapp.runner import StepTrack
-from flightapp.vehicle import Telemetry
+from flightapp.flight.runner import StepTrack
+from flightapp.flight.vehicles.protocol import Telemetry
+from flightapp.policies.protocol import Observation
 from mission.action import Waypoint
 
 BLANK = np.zeros((4, 4, 3), np.uint8)
@@ -61,8 +61,8 @@ def test_the_lockstep_red_truck_flight_does_not_pitch_back_and_forth_every_step(
     import json
     from pathlib import Path
 
-    from flightapp.mcap_read import read_messages
-    from flightapp.mission_cli import main
+    from flightapp.cli.mission import main
+    from flightapp.logs.reader import read_messages
 
     with contextlib.redirect_stdout(io.StringIO()) as buf:
         rc = main(["land on the red truck", "--lockstep", "--policy", "baseline", "--log-dir", str(tmp_path), "--json"])

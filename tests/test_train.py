@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from flightapp.collect import collect
 from flightapp.freqnav.checkpoint import load_checkpoint
 from flightapp.freqnav.config import FreqNavConfig
 from flightapp.freqnav.inputs import stack_views, to_tensors
-from flightapp.train import ShardDataset, TrainArgs, train
+from flightapp.training.collect import collect
+from flightapp.training.train import ShardDataset, TrainArgs, train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,8 +30,8 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_collect_refuses_the_scenarios_that_eval_scores(tmp_path: Path) -> None:
-    from flightapp.collect import COLLECT_SEED_BASE, evaluation_overlap
-    from flightapp.evaluate import MAX_EVAL_EPISODES, episode_scenario
+    from flightapp.sitl.episodes import MAX_EVAL_EPISODES, episode_scenario
+    from flightapp.training.collect import COLLECT_SEED_BASE, evaluation_overlap
     from sim.scenario import random_scenario
     from tests.test_mission_cli import assert_one_line_error, flightapp
 
@@ -100,7 +100,7 @@ def test_stop_radius_widens_the_stop_label_to_the_samples_near_the_target(datase
 
 
 def test_absent_target_negatives_name_nothing_in_the_world_and_carry_no_target(dataset: Path) -> None:
-    from flightapp.collect import COLLECT_SEED_BASE
+    from flightapp.training.collect import COLLECT_SEED_BASE
     from sim.scenario import parse_target, random_scenario
 
     data = ShardDataset([dataset], negatives=0.9)
@@ -123,7 +123,7 @@ def test_absent_target_negatives_name_nothing_in_the_world_and_carry_no_target(d
 
 
 def test_pair_cells_mark_every_object_in_view_and_agree_with_the_target_mask(dataset: Path) -> None:
-    from flightapp.referents import pair_cells_grid, pair_mask, visible_pairs
+    from flightapp.freqnav.referents import pair_cells_grid, pair_mask, visible_pairs
     from sim.scenario import parse_target
     from sim.world import WorldObject
 
@@ -148,7 +148,7 @@ def test_pair_cells_mark_every_object_in_view_and_agree_with_the_target_mask(dat
 
 
 def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path) -> None:
-    from flightapp.referents import pair_mask, visible_pairs
+    from flightapp.freqnav.referents import pair_mask, visible_pairs
     from sim.scenario import parse_target
 
     data = ShardDataset([dataset], referents=0.9)
@@ -171,7 +171,7 @@ def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path
 
 def test_referent_contrast_names_a_same_colour_object_of_another_category_when_one_is_in_view(
         dataset: Path) -> None:
-    from flightapp.referents import visible_pairs
+    from flightapp.freqnav.referents import visible_pairs
     from sim.scenario import parse_target
 
     def same_colour_share(contrast: float) -> tuple[float, int]:
@@ -195,7 +195,7 @@ def test_referent_contrast_names_a_same_colour_object_of_another_category_when_o
 def test_stop_referents_rename_stop_samples_to_an_object_out_of_reach(dataset: Path) -> None:
     import math
 
-    from flightapp.collect import COLLECT_SEED_BASE
+    from flightapp.training.collect import COLLECT_SEED_BASE
     from mission.metrics import SUCCESS_RADIUS_M
     from sim.scenario import parse_target, random_scenario
 
@@ -259,8 +259,8 @@ def test_probe_shows_the_passes_on_the_same_samples_and_the_cli_prints_them(data
     import contextlib
     import io
 
-    from flightapp.grounding_probe import main, probe
-    from flightapp.policies import SHIPPED_CHECKPOINTS
+    from flightapp.policies.registry import SHIPPED_CHECKPOINTS
+    from flightapp.training.grounding_probe import main, probe
 
     passes = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12)
     (true, n), (swapped, n_swapped) = passes["true"], passes["absent target"]
@@ -281,7 +281,7 @@ def test_probe_shows_the_passes_on_the_same_samples_and_the_cli_prints_them(data
     for name in ("true", "other in view"):
         assert 0.0 <= masked[name][0].mask_on_named <= 1.0
     assert masked["absent target"][0].mask_on_named != masked["absent target"][0].mask_on_named  # nan: nothing named
-    from flightapp.errors import UserError
+    from flightapp.common.errors import UserError
 
     with pytest.raises(UserError, match="no visible-target sample"):
         probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12, max_distance_m=-1.0)
@@ -327,7 +327,7 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
 
 
 def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Path) -> None:
-    from flightapp.referents import CATEGORY_CLASSES, category_cells, pair_cells_grid, pair_mask
+    from flightapp.freqnav.referents import CATEGORY_CLASSES, category_cells, pair_cells_grid, pair_mask
     from sim.world import COLOUR_NAMES, WorldObject
 
     objs = (WorldObject("truck", "red", 0, 0, 0, 1, 1, 1, True), WorldObject("truck", "blue", 0, 0, 0, 1, 1, 1),
@@ -349,8 +349,8 @@ def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Pa
 
 
 def test_the_category_head_is_added_to_an_init_and_its_loss_falls(dataset: Path, tmp_path: Path) -> None:
-    from flightapp.errors import UserError
-    from flightapp.train import main
+    from flightapp.common.errors import UserError
+    from flightapp.training.train import main
 
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
@@ -385,8 +385,8 @@ def test_joint_stage_one_trains_the_action_head_with_perception(dataset: Path, t
 
 
 def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path, tmp_path: Path) -> None:
-    from flightapp.errors import UserError
-    from flightapp.train import main
+    from flightapp.common.errors import UserError
+    from flightapp.training.train import main
 
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
@@ -412,8 +412,8 @@ def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path
 
 def test_near_weight_draws_the_samples_near_the_target_more_often_in_stage_one(dataset: Path,
                                                                               tmp_path: Path) -> None:
-    from flightapp.errors import UserError
-    from flightapp.train import _batch_indices, main
+    from flightapp.common.errors import UserError
+    from flightapp.training.train import _batch_indices, main
 
     n, bs = 1000, 50
     weights = np.where(np.arange(n) < 100, 3.0, 1.0)  # the first 100 "near": 300 of 1,200 weight units
@@ -432,9 +432,9 @@ def test_near_weight_draws_the_samples_near_the_target_more_often_in_stage_one(d
 
 def test_colour_synonyms_rename_colours_to_look_alikes_and_the_lexicon_is_added_to_an_init(
         dataset: Path, tmp_path: Path) -> None:
-    from flightapp.errors import UserError
-    from flightapp.freqnav.lexicon import colour_word
-    from flightapp.train import main
+    from flightapp.common.errors import UserError
+    from flightapp.lexicon.colours import colour_word
+    from flightapp.training.train import main
 
     sets = ShardDataset(dataset), ShardDataset(dataset, colour_synonyms=1.0)
     idx = np.arange(len(sets[0]))
@@ -478,7 +478,7 @@ def test_the_size_lexicon_is_added_to_an_init_and_learns_off_its_zero_init(datas
     assert load_checkpoint(tuned).config.size_lexicon and not load_checkpoint(base).config.size_lexicon
     assert sorted(set(after) - set(before)) == ["backbone.size_lexicon.bias", "backbone.size_lexicon.weight"]
     assert np.abs(after["backbone.size_lexicon.weight"]).max() > 1e-3
-    from flightapp.errors import UserError
+    from flightapp.common.errors import UserError
     with pytest.raises(UserError, match="widens the size lexicon"):  # its projection would change shape
         train(TrainArgs(dataset, tmp_path / "alt", stage1_steps=1, stage2_steps=0, batch_size=4, threads=1,
                         init=tuned, size_lexicon=True, size_altitude=True))
@@ -554,7 +554,7 @@ def test_torchrun_ddp_with_two_gloo_processes(dataset: Path, tmp_path: Path, fre
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                           "--master_addr", "127.0.0.1", "--master_port", str(free_port("tcp")), "-m", "flightapp.cli", "train",
+                           "--master_addr", "127.0.0.1", "--master_port", str(free_port("tcp")), "-m", "flightapp.cli.main", "train",
                            "--data", str(dataset), "--out", str(out), "--stage1-steps", "2", "--stage2-steps", "2",
                            "--batch-size", "2", "--threads", "1"],
                           capture_output=True, text=True, timeout=600, cwd=REPO, env=env)

@@ -9,17 +9,15 @@ import time
 import pytest
 from textual.widgets import Static
 
-from flightapp.cameras import SimCameraSource
-from flightapp.inprocess_vehicle import InProcessVehicle
-from flightapp.mission_cli import _sim_vehicle, _with_scenario_prior
-from flightapp.monitor_link import MonitorClient, MonitorServer, decode_thumbnail
-from flightapp.policies import make_policy
-from flightapp.runner import MissionRunner, OperatorInbox
-from flightapp.tui import LocalSource, MissionMonitor, RemoteSource, image_to_text, policy_text
+from flightapp.cli.mission import _with_scenario_prior
+from flightapp.flight.runner import MissionRunner, OperatorInbox
+from flightapp.logs.monitor_link import MonitorClient, MonitorServer, decode_thumbnail
+from flightapp.logs.tui import LocalSource, MissionMonitor, RemoteSource, image_to_text, policy_text
+from flightapp.sitl.episodes import lockstep_world
+from flightapp.sitl.policies import make_sim_policy
 from mission.spec import MissionSpec
 from mission.state_machine import Phase
 from sim.scenario import SCENARIO_DIR, load_scenario
-from sim.vehicle import SimVehicle
 
 
 def lockstep_runner(scenario_file: str = "red_truck.json", policy: str = "oracle"
@@ -27,11 +25,9 @@ def lockstep_runner(scenario_file: str = "red_truck.json", policy: str = "oracle
     """A real in-process mission (as `flightapp mission --lockstep --policy P` builds it), no log."""
     scenario = load_scenario(SCENARIO_DIR / scenario_file)
     spec = _with_scenario_prior(MissionSpec(scenario.instruction), scenario)
-    sim = _sim_vehicle(scenario, 0, SimVehicle)
-    vehicle = InProcessVehicle(sim)
-    camera = SimCameraSource(scenario.world(), lambda: sim.pose_snapshot[:2])
+    world = lockstep_world(scenario, 0)
     operator = OperatorInbox()
-    runner = MissionRunner(vehicle, camera, make_policy(policy, scenario), spec, None, operator)
+    runner = MissionRunner(world.vehicle, world.camera, make_sim_policy(policy, scenario), spec, None, operator)
     return runner, operator
 
 

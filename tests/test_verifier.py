@@ -9,15 +9,31 @@ import numpy as np
 import pytest
 import torch
 
-from flightapp.freqnav.lexicon import LEXICON_RGB
-from flightapp.freqnav.size_lexicon import SIZES_M
-from flightapp.verifier import (DEFAULT_THRESHOLD, GROUND_M_PER_PX, NONE, VIEW_PX, Verifier, VerifierConfig,
-                                Reading, VerifierError, colour_probability, judge, judges_words, knows_words,
-                                load_verifier, mean_reading, metric_view, save_verifier, size_probability,
-                                verdicts)
-from flightapp.verifier_train import fit_attribute_head, render_views, score, train_verifier
-from sim.world import ALL_COLOURS
+from flightapp.lexicon.colours import LEXICON_RGB
+from flightapp.lexicon.sizes import SIZES_M
+from flightapp.policies.landing.verifier import (
+    DEFAULT_THRESHOLD,
+    GROUND_M_PER_PX,
+    NONE,
+    VIEW_PX,
+    Reading,
+    Verifier,
+    VerifierConfig,
+    VerifierError,
+    colour_probability,
+    judge,
+    judges_words,
+    knows_words,
+    load_verifier,
+    mean_reading,
+    metric_view,
+    save_verifier,
+    size_probability,
+    verdicts,
+)
+from flightapp.training.verifier_train import fit_attribute_head, render_views, score, train_verifier
 from sim.camera import FOCAL_PX, IMAGE_SIZE
+from sim.world import ALL_COLOURS
 
 
 def _white_extent(view: np.ndarray) -> int:
@@ -203,7 +219,7 @@ def test_the_attribute_head_learns_to_read_colour_and_size_and_round_trips(tmp_p
 
 
 def test_repainted_training_objects_never_come_near_a_held_out_colour() -> None:
-    from flightapp.verifier_train import HELD_OUT_MARGIN, PAINTED, _paint
+    from flightapp.training.verifier_train import HELD_OUT_MARGIN, PAINTED, _paint
     from sim.world import COLOURS
 
     rng = np.random.default_rng(0)

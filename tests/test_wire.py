@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flightapp import wire
+from flightapp.serving import wire
 
 JPEG = b"\xff\xd8\xff\xe0" + b"\x00" * 20
 

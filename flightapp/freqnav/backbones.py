@@ -20,9 +20,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from flightapp.freqnav.config import GRID, FreqNavConfig
-from flightapp.freqnav.size_lexicon import FEATURE_DIM as SIZE_FEATURE_DIM
-from flightapp.freqnav.size_lexicon import size_features, view_zoom
-from flightapp.policy import STATE_ALTITUDE_SCALE_M
+from flightapp.lexicon.sizes import FEATURE_DIM as SIZE_FEATURE_DIM
+from flightapp.lexicon.sizes import size_features, view_zoom
+from flightapp.policies.protocol import STATE_ALTITUDE_SCALE_M
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -283,7 +283,7 @@ class TinyBackbone(nn.Module):
         self.lexicon: nn.Linear | None = None
         if config.colour_lexicon:
             # imported here: the lexicon loads matplotlib (0.3 s), which no shipped checkpoint needs
-            from flightapp.freqnav.lexicon import FEATURE_DIM
+            from flightapp.lexicon.colours import FEATURE_DIM
 
             self.lexicon = _zero_linear(FEATURE_DIM, h)
         self.size_lexicon: nn.Linear | None = None
@@ -313,7 +313,7 @@ class TinyBackbone(nn.Module):
         dtype = self.text_proj.weight.dtype
         tokens = self.text_proj(raw.to(dev, dtype)) + self.text_pos[:n]
         if self.lexicon is not None:
-            from flightapp.freqnav.lexicon import colour_features
+            from flightapp.lexicon.colours import colour_features
 
             colour = torch.from_numpy(colour_features(instructions)).to(dev, dtype)
             tokens = tokens + self.lexicon(colour)[:, None, :]

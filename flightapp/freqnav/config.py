@@ -49,10 +49,10 @@ class FreqNavConfig:
     # same-category object of another colour alike.
     film: bool = False
     # Not in the preprint: add a learned projection of the named colour's RGB from a general colour
-    # lexicon (flightapp/freqnav/lexicon.py) to every instruction token; tiny backbone only
+    # lexicon (flightapp/lexicon/colours.py) to every instruction token; tiny backbone only
     colour_lexicon: bool = False
     # Not in the preprint: the same for the named noun's typical size from a general size lexicon
-    # (flightapp/freqnav/size_lexicon.py); tiny backbone only
+    # (flightapp/lexicon/sizes.py); tiny backbone only
     size_lexicon: bool = False
     # ... and that projection also reads log altitude (state[0]), so the named size can be put into
     # pixels: a plain box's metres-per-pixel scale with altitude, which nothing else in the backbone sees

@@ -38,8 +38,8 @@ from flightapp.freqnav.grounding import (
     target_mask_loss,
 )
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
+from flightapp.freqnav.referents import CATEGORY_CLASSES
 from flightapp.freqnav.router import FrequencyTokenRouter, routing_information_loss
-from flightapp.referents import CATEGORY_CLASSES
 
 
 @dataclass

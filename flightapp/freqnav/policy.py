@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from flightapp.common.workers import THREADS_ENV
 from flightapp.freqnav.config import VIEW_PX
 from flightapp.freqnav.inputs import history_vector
 from flightapp.freqnav.model import FreqNavModel
 from flightapp.freqnav.router import BANK_NAMES
 from flightapp.freqnav.sighting import mask_sighting, mask_sightings
-from flightapp.policy import Observation, PolicyResult
-from flightapp.workers import THREADS_ENV
+from flightapp.policies.protocol import Observation, PolicyResult
 from mission.action import Waypoint
 from mission.leads import Sighting
 

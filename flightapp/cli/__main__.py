@@ -1,0 +1,5 @@
+import sys
+
+from flightapp.cli.main import main
+
+sys.exit(main())

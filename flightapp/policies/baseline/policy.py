@@ -1,0 +1,611 @@
+"""Classical colour-and-size baseline policy ("baseline"): OpenCV segmentation, no learning, no ground truth.
+
+The policy only reads the Observation: the two camera images, the instruction, the direction prior
+and the vehicle's own state (altitude, velocity, heading, position relative to its start). It never
+touches the simulator's world or scenario.
+
+Method
+------
+1. **Parse the instruction** into a colour word and a category word (``sim.scenario.parse_target``;
+   synonyms such as "lorry" and plurals are handled there), and an optional compass direction
+   ("fly north-east and land on ...") which is turned into a bearing from the start.
+2. **Colour segmentation.** The named colour is the palette RGB value of ``sim.world.COLOURS`` (what
+   "red" looks like in this world; no scenario information). A pixel matches when it is that colour
+   times a brightness factor: the best factor k = <p, c> / <c, c> must lie in [0.88, 1.08] for lit
+   top faces (or [0.45, 0.88] for shaded side faces, chromatic colours only, front view only) and the
+   residual |p - k c| must be small. Achromatic colours (white, black, silver) must also match the
+   palette value per channel within a few levels (hue says nothing there), and grey ones (white,
+   silver) use top faces only, as their shaded sides look like grey ground.
+3. **Connected components and size check.** In the *down* (nadir) view each component is measured
+   with a minimum-area rectangle. With the pinhole model (f = 112 px) and the altitude, the length
+   and width in pixels become metres: size_m = size_px * (altitude - object height) / f, for every
+   category hypothesis (its height from ``CATEGORY_SIZES``). The blob is classified as the category
+   whose footprint fits best (log-size error); it is **accepted** when the named category fits within
+   tolerance and no other category fits clearly better, **rejected** otherwise. This is what tells the
+   red truck from red cars (same colour, smaller) and from the blue truck (other colour: no blob at
+   all). Blobs cut by the image border or irregular (occluded) give no vote, only a position.
+   In the *front* view (pitched down 25 deg) a blob's lowest pixel is intersected with the ground
+   plane (ray-ground intersection with the altitude) to get its range and bearing, and its width in
+   metres at that range is checked loosely against the category's footprint (too-big blobs such as
+   buildings or a bus are penalised, never accepted: only the down view can confirm).
+   The vehicle's attitude is not in the observation; the steady lean of a multirotor in forward
+   flight (about 1.1 deg per m/s) is estimated from its body velocity and taken out of both rays.
+4. **Candidate map.** Detections are kept as candidates in the local north/east frame (own position
+   and heading at capture), merged with a range-dependent gate, and carry accept/reject votes from
+   the down view. Candidates with enough reject votes, or which never show up in the down view when
+   the vehicle is over them, are ignored from then on, so the search moves on from the red cars.
+5. **Behaviour.** With an accepted candidate: fly to it (turn toward it, forward step limited so as not
+   to overshoot), descend toward 12 m once within 15 m horizontally, and set stop_prob high when the
+   down view shows it centred within 2.5 m and the vehicle is below 16 m. With an unverified
+   candidate: fly over it at cruise altitude (25 m) to look at it in the down view. With none: search
+   at 25 m AGL: toward the rough target of the direction prior (then an expanding square around it),
+   or along the instruction's compass bearing (a lawnmower in that sector), or, with no hint, a turn
+   on the spot followed by an expanding square around the start whose lane spacing (150 m) matches
+   the front camera's useful swath. ``grounded`` is True while a plausible candidate is seen
+   (front or down view); stop_prob is 0 unless the target is confirmed.
+
+``confidence`` is the tracked candidate's score, ``info`` holds the detection details (view, pixel
+centroid, metres offset, size estimate, votes, mode) and ``heatmap`` is a 16 x 8 grid of the colour
+mask over the stacked front (top) and down (bottom) views.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from flightapp.policies.protocol import Observation, PolicyResult
+from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint
+from mission.search import expanding_square, parse_compass
+from sim.camera import DOWN_CAMERA, FRONT_CAMERA
+from sim.scenario import parse_target
+from sim.world import CATEGORY_SIZES, COLOURS
+
+# -- tunables (generic, not per scenario) ------------------------------------------------------------
+CRUISE_ALT_M = 25.0  # search / transit altitude: above the clutter (<= 18 m)
+FINAL_ALT_M = 12.0  # descend toward this over a confirmed target
+DESCENT_RADIUS_M = 15.0  # start descending when a confirmed target is this close horizontally
+STOP_RADIUS_M = 2.5  # stop when centred this well ...
+STOP_MAX_ALT_M = 16.0  # ... and this low
+CRUISE_SPEED_M = 5.0  # per 1 s step (the envelope's horizontal speed limit)
+SLOW_RADIUS_M = 15.0
+MAX_TURN_WHILE_MOVING = math.radians(60.0)
+SEARCH_LANE_M = 150.0  # expanding square lane spacing (front camera swath at ~100 m range)
+WAYPOINT_REACHED_M = 20.0
+MIN_BLOB_PX = 3
+PX_PAD = -0.5  # minAreaRect of pixel centres -> extent
+
+SIZE_TOL = 0.30  # log-size tolerance of a footprint fit (+ pixel quantisation)
+VOTE_MAX_SPEED_M_S = 2.0  # size votes only from a steady vehicle
+ACCEPT_MARGIN = 0.03  # the named category must fit (nearly) best: a van is not a car
+ACCEPT_VOTES = 2
+REJECT_VOTES = 2
+MISS_STEPS = 4
+TILT_PER_M_S = math.radians(1.1)  # steady lean of the airframe per m/s of airspeed
+FRONT_MAX_RANGE_M = 260.0
+HINT_MAX_PENALTY_M = 120.0  # farther ground fixes are too uncertain to use
+DOWN_GATE_M = 10.0  # nadir fixes of one object fall within this of each other
+FRONT_RANGE_GATE = math.log(1.6)  # front-view ranges agree within this factor
+BRAKE_M_S2 = 1.5  # forward speed may drop this much per step ...
+ACCEL_M_S2 = 1.5  # ... and rise this much  # over a candidate this many steps without seeing it in the down view: drop it
+
+_GREYS = ("white", "silver")
+
+
+def accepted_goal(info: dict[str, Any]) -> tuple[float, float] | None:
+    """The (north, east) of the candidate a baseline answer's info says it has accepted, or None."""
+    goal = info.get("goal_ne")
+    if goal is None or info.get("goal_status") != "accepted":
+        return None
+    return float(goal[0]), float(goal[1])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+def _sinc(x: float) -> float:
+    return 1.0 if abs(x) < 1e-9 else math.sin(x) / x
+
+# -- colour segmentation ----------------------------------------------------------------------------
+
+def colour_masks(img: np.ndarray, rgb: tuple[int, int, int], sides: bool) -> np.ndarray:
+    """uint8 mask (255 = match) of pixels that are the colour `rgb` (lit, or shaded when `sides`)."""
+    p = img.reshape(-1, 3).astype(np.float32)
+    c = np.asarray(rgb, np.float32)
+    cn = float(np.linalg.norm(c))
+    k = (p @ c) / (cn * cn)
+    resid = np.linalg.norm(p - k[:, None] * c[None, :], axis=1)
+    m = (k > 0.88) & (k < 1.08) & (resid < 5.0 + 0.03 * cn)
+    if float(c.max() - c.min()) < 40.0:
+        # Achromatic (white, black, silver): hue says nothing, so ask for the colour itself.
+        m &= np.abs(p - c).max(axis=1) <= 6.0
+    if sides:
+        m |= (k >= 0.45) & (k <= 0.88) & (resid < 3.0 + 0.03 * k * cn)
+    return (m.reshape(img.shape[:2]).astype(np.uint8)) * 255
+
+# -- detections ---------------------------------------------------------------------------------------
+
+@dataclass
+class Detection:
+    view: str  # "front" or "down"
+    u: float  # pixel centroid
+    v: float
+    area_px: int
+    fwd_m: float  # body-frame ground offset of the object (forward, right)
+    right_m: float
+    length_m: float | None = None  # down view, for the named category's height
+    width_m: float | None = None
+    best_category: str | None = None
+    fit: float | None = None  # named category's log-size error
+    vote: int = 0  # +1 accept, -1 reject, 0 no vote (partial / occluded / front view)
+    plausibility: float = 1.0  # 0..1, front view size consistency
+    range_m: float = 0.0
+
+    def as_info(self) -> dict[str, Any]:
+        d = {"view": self.view, "pixel": [round(self.u, 1), round(self.v, 1)], "area_px": self.area_px,
+             "offset_fwd_m": round(self.fwd_m, 2), "offset_right_m": round(self.right_m, 2),
+             "range_m": round(self.range_m, 1), "vote": self.vote, "plausibility": round(self.plausibility, 2)}
+        if self.length_m is not None:
+            d.update(length_m=round(self.length_m, 2), width_m=round(float(self.width_m or 0.0), 2),
+                     best_category=self.best_category, fit=None if self.fit is None else round(self.fit, 3))
+        return d
+
+def tilt_rotation(pitch_down_rad: float, roll_right_rad: float) -> np.ndarray:
+    """Body -> level-frame rotation for a nose-down pitch and right-wing-down roll (x fwd, y right, z down)."""
+    cp, sp = math.cos(pitch_down_rad), math.sin(pitch_down_rad)
+    cr, sr = math.cos(roll_right_rad), math.sin(roll_right_rad)
+    Rp = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
+    Rr = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Rp @ Rr
+
+def estimated_tilt(obs: Observation) -> np.ndarray:
+    """The vehicle's attitude is not observed: estimate it from the body velocity (a multirotor leans
+    into its flight direction, about TILT_PER_M_S per m/s against drag)."""
+    c, s = math.cos(obs.yaw_rad), math.sin(obs.yaw_rad)
+    v = obs.velocity_ned
+    fwd, right = c * v[0] + s * v[1], -s * v[0] + c * v[1]
+    if not (math.isfinite(fwd) and math.isfinite(right)):
+        return np.eye(3)
+    return tilt_rotation(TILT_PER_M_S * fwd, TILT_PER_M_S * right)
+
+def _components(mask: np.ndarray):  # type: ignore[no-untyped-def]
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    for i in range(1, n):
+        yield i, labels, stats[i], cents[i]
+
+def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
+                tilt: np.ndarray | None = None) -> list[Detection]:
+    """Named-colour blobs in the nadir view, measured in metres and classified by footprint size."""
+    cam = DOWN_CAMERA
+    mask = colour_masks(img, COLOURS[colour], sides=False)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    out = []
+    h_named = CATEGORY_SIZES[category][2] if category else 2.0
+    for i, labels, st, cen in _components(mask):
+        x, y, w, h, area = (int(s) for s in st)
+        if area < MIN_BLOB_PX:
+            continue
+        ys, xs = np.nonzero(labels[y:y + h, x:x + w] == i)
+        pts = np.stack([xs + x, ys + y], axis=1).astype(np.float32)
+        (_, _), (rw, rh), _ = cv2.minAreaRect(pts)
+        lpx, wpx = max(max(rw, rh) + PX_PAD, 1.0), max(min(rw, rh) + PX_PAD, 1.0)
+        fill = area / max(lpx * wpx, 1.0)
+        border = x <= 0 or y <= 0 or x + w >= cam.width or y + h >= cam.height
+        z = max(altitude_m - h_named, 1.0)
+        u, v = float(cen[0]), float(cen[1])
+        ray = cam.R_body_cam @ np.array([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, 1.0])
+        if tilt is not None:
+            ray = tilt @ ray
+        ray = ray / max(ray[2], 0.2)
+        det = Detection("down", u, v, area, float(ray[0] * z), float(ray[1] * z),
+                        lpx * z / cam.fx, wpx * z / cam.fx)
+        det.range_m = math.hypot(det.fwd_m, det.right_m)
+        if category is not None:
+            fits = {}
+            for cat, (L, W, H) in CATEGORY_SIZES.items():
+                zc = max(altitude_m - H, 1.0)
+                fits[cat] = abs(math.log(lpx * zc / cam.fx / L)) + abs(math.log(wpx * zc / cam.fx / W))
+            best = min(fits, key=fits.__getitem__)
+            det.best_category, det.fit = best, fits[category]
+            tol = SIZE_TOL + 1.5 / max(wpx, 1.0) + 1.5 / max(lpx, 1.0)
+            too_big = lpx * z / cam.fx > 1.25 * CATEGORY_SIZES[category][0] + 1.0
+            if border:
+                # Cut by the image edge: only a clearly too-big blob says something (a reject).
+                det.vote = -1 if too_big and wpx * z / cam.fx > 1.6 * CATEGORY_SIZES[category][1] else 0
+            elif fill < 0.55:
+                det.vote = 0  # irregular: occluded or merged; look again
+            elif fits[category] < tol and fits[category] <= fits[best] + ACCEPT_MARGIN:
+                det.vote = 1
+            elif fits[category] > tol or fits[best] < fits[category] - 0.15:
+                det.vote = -1
+        out.append(det)
+    return out
+
+def detect_front(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
+                 tilt: np.ndarray | None = None) -> list[Detection]:
+    """Named-colour blobs in the forward view, placed on the ground by ray-ground intersection."""
+    cam = FRONT_CAMERA
+    mask = colour_masks(img, COLOURS[colour], sides=colour not in _GREYS)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    R = cam.R_body_cam if tilt is None else tilt @ cam.R_body_cam
+    L, W, H = CATEGORY_SIZES[category] if category else (5.0, 2.5, 2.0)
+    diag = math.hypot(L, W)
+    out = []
+    for _, _, st, cen in _components(mask):
+        x, y, w, h, area = (int(s) for s in st)
+        if area < MIN_BLOB_PX:
+            continue
+        u, vb = float(cen[0]), float(y + h - 0.5)  # the lowest row touches the ground
+        d = R @ np.array([(u - cam.cx) / cam.fx, (vb - cam.cy) / cam.fy, 1.0])
+        if d[2] < 0.02:
+            continue  # at or above the horizon: no ground intersection
+        t = altitude_m / d[2]
+        fwd, right = float(t * d[0]), float(t * d[1])
+        rng = float(t * np.linalg.norm(d))
+        if math.hypot(fwd, right) > FRONT_MAX_RANGE_M:
+            continue
+        det = Detection("front", u, float(cen[1]), area, fwd, right, range_m=math.hypot(fwd, right))
+        # Loose size check: apparent width in metres vs the footprint (between W and the diagonal).
+        width_m = w * rng / cam.fx
+        height_m = h * rng / cam.fy
+        slack = 2.0 * rng / cam.fx  # two pixels
+        plaus = 1.0
+        if width_m > 1.4 * diag + slack:
+            plaus *= max(0.05, (1.4 * diag + slack) / width_m) ** 2
+        if width_m + slack < 0.5 * W:
+            plaus *= 0.3
+        if height_m > 1.6 * (H + L) + slack:
+            plaus *= 0.2
+        if x <= 0 or x + w >= cam.width:
+            plaus = min(plaus, 0.8)
+        det.plausibility = plaus
+        out.append(det)
+    return out
+
+# -- candidate map ----------------------------------------------------------------------------------
+
+@dataclass
+class Candidate:
+    north: float
+    east: float
+    sigma: float
+    first_step: int
+    last_seen: int
+    score: float = 0.5
+    accept: int = 0
+    reject: int = 0
+    misses: int = 0
+    down_seen: int = 0
+    merged: bool = False  # folded into another candidate
+
+    @property
+    def status(self) -> str:
+        if self.merged:
+            return "rejected"
+        if self.misses >= MISS_STEPS:
+            return "rejected"  # should be right below us but is not there: a false or lost track
+        if self.accept >= ACCEPT_VOTES and self.accept >= 2 * self.reject:
+            return "accepted"
+        if self.reject >= REJECT_VOTES and self.reject > self.accept:
+            return "rejected"
+        return "unverified"
+
+def _to_world(obs: Observation, fwd: float, right: float) -> tuple[float, float]:
+    c, s = math.cos(obs.yaw_rad), math.sin(obs.yaw_rad)
+    return float(obs.position_ned[0] + fwd * c - right * s), float(obs.position_ned[1] + fwd * s + right * c)
+
+def _to_body(obs: Observation, north: float, east: float) -> tuple[float, float]:
+    dn, de = north - float(obs.position_ned[0]), east - float(obs.position_ned[1])
+    c, s = math.cos(obs.yaw_rad), math.sin(obs.yaw_rad)
+    return dn * c + de * s, -dn * s + de * c
+
+@dataclass
+class _State:
+    colour: str | None = None
+    category: str | None = None
+    compass: float | None = None
+    candidates: list[Candidate] = field(default_factory=list)
+    plan: list[tuple[float, float]] = field(default_factory=list)
+    plan_kind: str = ""
+    scan_steps: int = 0
+    tracking: int | None = None  # index into candidates
+    last_step: int = -1
+    last_dx: float = 0.0
+
+class ColourBaselinePolicy:
+    """Classical baseline: colour segmentation + size check + scripted search (see module docstring)."""
+
+    name = "baseline"
+
+    def __init__(self, spec: ActionSpec = DEFAULT_ACTION_SPEC) -> None:
+        self.spec = spec
+        self._s = _State()
+
+    def reset(self, instruction: str) -> None:
+        colour, category = parse_target(instruction)
+        self._s = _State(colour=colour, category=category, compass=parse_compass(instruction))
+
+    # -- main ---------------------------------------------------------------------------------------
+    def predict(self, obs: Observation) -> PolicyResult:
+        s = self._s
+        if s.colour is None and s.category is None and s.last_step < 0:
+            self.reset(obs.instruction)
+        s.last_step = obs.step
+        alt = float(obs.altitude_m)
+        dets: list[Detection] = []
+        masks = None
+        if s.colour is not None:
+            tilt = estimated_tilt(obs)
+            down = detect_down(obs.down, s.colour, s.category, alt, tilt)
+            front = detect_front(obs.front, s.colour, s.category, alt, tilt)
+            dets = down + front
+            masks = (colour_masks(obs.front, COLOURS[s.colour], s.colour not in _GREYS),
+                     colour_masks(obs.down, COLOURS[s.colour], False))
+        seen = self._update_candidates(obs, dets)
+        info: dict[str, Any] = {"colour": s.colour, "category": s.category,
+                                "detections": [d.as_info() for d in sorted(dets, key=lambda d: -d.area_px)[:6]]}
+        goal = self._choose(obs)
+        stop = 0.0
+        grounded = False
+        confidence = 0.0
+        if goal is not None:
+            cand = s.candidates[goal]
+            fwd, right = _to_body(obs, cand.north, cand.east)
+            dist = math.hypot(fwd, right)
+            status = cand.status
+            confidence = float(cand.score)
+            grounded = goal in seen or (obs.step - cand.last_seen) <= 1
+            if status == "accepted":
+                alt_des = FINAL_ALT_M if dist < DESCENT_RADIUS_M else CRUISE_ALT_M
+                down_now = [d for d in dets if d.view == "down" and d.vote >= 0 and
+                            math.hypot(*(np.subtract(_to_world(obs, d.fwd_m, d.right_m),
+                                                     (cand.north, cand.east)))) < 5.0]
+                if down_now:
+                    # Use the freshest nadir measurement for the final centring.
+                    d = min(down_now, key=lambda d: d.range_m)
+                    fwd, right, dist = d.fwd_m, d.right_m, d.range_m
+                    if dist <= STOP_RADIUS_M and alt <= STOP_MAX_ALT_M:
+                        stop = 0.95
+                wp = self._steer(obs, fwd, right, alt_des, slow_radius=SLOW_RADIUS_M)
+                mode = "land" if stop > 0.5 else "approach"
+            else:
+                wp = self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=8.0)
+                mode = "inspect"
+            info.update(mode=mode, goal_ne=[round(cand.north, 1), round(cand.east, 1)],
+                        goal_offset_m=[round(fwd, 2), round(right, 2)], goal_status=status,
+                        votes=[cand.accept, cand.reject], misses=cand.misses)
+        else:
+            wp, mode = self._search(obs)
+            info.update(mode=mode)
+        info["n_candidates"] = len(s.candidates)
+        info["n_rejected"] = sum(c.status == "rejected" for c in s.candidates)
+        heat = None
+        if masks is not None:
+            stacked = np.vstack(masks).astype(np.float32) / 255.0
+            heat = cv2.resize(stacked, (8, 16), interpolation=cv2.INTER_AREA)
+        wp = self._smooth(wp)
+        return PolicyResult(wp, stop, grounded, confidence, heatmap=heat, info=info)
+
+    def predict_detections(self, obs: Observation) -> list[Detection]:
+        """Detections of the named target in both views (no state change); for tests and tools."""
+        s = self._s
+        if s.colour is None:
+            return []
+        return (detect_down(obs.down, s.colour, s.category, obs.altitude_m)
+                + detect_front(obs.front, s.colour, s.category, obs.altitude_m))
+
+    # -- candidates ---------------------------------------------------------------------------------
+    def _update_candidates(self, obs: Observation, dets: list[Detection]) -> set[int]:
+        s = self._s
+        seen: set[int] = set()
+        pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
+        speed = float(np.hypot(obs.velocity_ned[0], obs.velocity_ned[1]))
+        for d in sorted(dets, key=lambda d: d.view != "down"):  # down view first: precise
+            n, e = _to_world(obs, d.fwd_m, d.right_m)
+            best, best_cost = None, math.inf
+            if d.view == "down":
+                # Nadir fixes are good to a few metres (the vehicle's tilt is unknown to us).
+                for i, c in enumerate(s.candidates):
+                    if c.merged:
+                        continue
+                    dd = math.hypot(c.north - n, c.east - e)
+                    if dd < DOWN_GATE_M and dd < best_cost:
+                        best, best_cost = i, dd
+            else:
+                # Front fixes: the bearing is good, the range (ray-ground intersection) is not.
+                b = math.atan2(e - pe, n - pn)
+                r = max(d.range_m, 1.0)
+                gate_b = max(math.radians(2.5), math.atan2(6.0, r))
+                for i, c in enumerate(s.candidates):
+                    if c.merged:
+                        continue
+                    rc = max(math.hypot(c.north - pn, c.east - pe), 1.0)
+                    db = abs(_wrap(math.atan2(c.east - pe, c.north - pn) - b))
+                    gb = max(gate_b, math.atan2(6.0, rc))
+                    lr = abs(math.log(r / rc))
+                    if db < gb and lr < FRONT_RANGE_GATE:
+                        cost = db / gb + lr / FRONT_RANGE_GATE
+                        if cost < best_cost:
+                            best, best_cost = i, cost
+            sigma = 1.5 if d.view == "down" else 2.0 + 0.15 * d.range_m
+            if best is None:
+                score = 0.5 * d.plausibility if d.view == "front" else 0.6
+                s.candidates.append(Candidate(n, e, sigma, obs.step, obs.step, score))
+                best = len(s.candidates) - 1
+            c = s.candidates[best]
+            if d.view == "down":
+                if speed > VOTE_MAX_SPEED_M_S:
+                    d.vote = 0  # leaning (and blurring) while fast: measure again when slow
+                if c.down_seen == 0:
+                    c.north, c.east, c.sigma = n, e, sigma
+                else:
+                    c.north, c.east = 0.6 * c.north + 0.4 * n, 0.6 * c.east + 0.4 * e
+                c.down_seen += 1
+                c.misses = 0
+                if d.vote > 0:
+                    c.accept += 1
+                elif d.vote < 0:
+                    c.reject += 1
+                if c.accept + c.reject:
+                    c.score = (c.accept + 0.5) / (c.accept + c.reject + 1.0)
+                self._merge_into(best, n, e)
+            else:
+                if c.down_seen == 0 and c.status != "rejected":
+                    wa, wb = 1.0 / c.sigma**2, 1.0 / sigma**2
+                    c.north = (c.north * wa + n * wb) / (wa + wb)
+                    c.east = (c.east * wa + e * wb) / (wa + wb)
+                    c.sigma = max(1.0, 1.0 / math.sqrt(wa + wb))
+                if c.accept + c.reject == 0:
+                    c.score = 0.8 * c.score + 0.2 * 0.5 * d.plausibility
+            c.last_seen = obs.step
+            seen.add(best)
+        # Candidates that should be in the down view now but are not: count a miss.
+        half = max(float(obs.altitude_m) - 3.0, 1.0) * 0.6  # inner 60 % of the nadir footprint
+        for i, c in enumerate(s.candidates):
+            if i in seen or c.status == "rejected":
+                continue
+            fwd, right = _to_body(obs, c.north, c.east)
+            if abs(fwd) < half and abs(right) < half:
+                c.misses += 1
+        return seen
+
+    def _merge_into(self, keep: int, n: float, e: float) -> None:
+        """Fold other live candidates near a nadir fix into it: one object, one set of votes."""
+        s = self._s
+        k = s.candidates[keep]
+        for i, c in enumerate(s.candidates):
+            if i == keep or c.merged or math.hypot(c.north - n, c.east - e) > DOWN_GATE_M:
+                continue
+            if c.status == "rejected" and c.down_seen == 0:
+                c.merged = True
+                continue
+            k.accept += c.accept
+            k.reject += c.reject
+            k.down_seen += c.down_seen
+            k.first_step = min(k.first_step, c.first_step)
+            c.merged = True
+
+    def _choose(self, obs: Observation) -> int | None:
+        s = self._s
+        best, best_cost = None, math.inf
+        pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
+        for i, c in enumerate(s.candidates):
+            st = c.status
+            if st == "rejected":
+                continue
+            if obs.step - c.last_seen > 60 and st != "accepted":
+                continue  # stale, probably a one-off false positive
+            dist = math.hypot(c.north - pn, c.east - pe)
+            penalty = self._hint_penalty(obs, c.north, c.east)
+            if penalty > HINT_MAX_PENALTY_M and st != "accepted" and not s.plan_kind.endswith("again"):
+                continue  # outside the hinted area: look there only once the hint is exhausted
+            cost = (dist + penalty) / max(c.score, 0.05)
+            if st == "accepted":
+                cost *= 0.1
+            if i == s.tracking:
+                cost *= 0.7  # hysteresis: do not flip between two candidates
+            if cost < best_cost:
+                best, best_cost = i, cost
+        s.tracking = best
+        return best
+
+    def _hint_penalty(self, obs: Observation, north: float, east: float) -> float:
+        """Extra cost (m) of a candidate that disagrees with the direction hint: visit it later."""
+        s = self._s
+        pr = obs.prior
+        if pr is not None and pr.distance_m is not None:
+            b = obs.yaw_rad + pr.eta_rad
+            cn = float(obs.position_ned[0]) + pr.distance_m * math.cos(b)
+            ce = float(obs.position_ned[1]) + pr.distance_m * math.sin(b)
+            return 2.0 * max(0.0, math.hypot(north - cn, east - ce) - 100.0)
+        bearing = s.compass
+        if pr is not None and pr.distance_m is None:
+            bearing = obs.yaw_rad + pr.eta_rad
+        if bearing is not None:
+            off = abs(_wrap(math.atan2(east, north) - bearing))  # as seen from the start
+            return 4.0 * max(0.0, math.degrees(off) - 30.0)
+        return 0.0
+
+    # -- flying -------------------------------------------------------------------------------------
+    def _steer(self, obs: Observation, fwd: float, right: float, alt_des: float,
+               slow_radius: float = SLOW_RADIUS_M, speed: float = CRUISE_SPEED_M) -> Waypoint:
+        """Waypoint toward a body-frame ground point: turn toward it, never overshoot, hold alt_des."""
+        spec = self.spec
+        alt = float(obs.altitude_m)
+        dist = math.hypot(fwd, right)
+        dz = min(max(alt - alt_des, spec.dz_min), spec.dz_max)
+        if dist < 0.75:
+            return Waypoint(0.0, dz, 0.0)
+        err = math.atan2(right, fwd)
+        if dist < 2.0 and abs(err) > math.radians(100):
+            # Just behind: back up a little rather than turn around on the spot.
+            return Waypoint(max(spec.dx_min, -dist * math.cos(math.pi - abs(err))), dz, 0.0)
+        dyaw = min(max(err, -spec.dyaw_max), spec.dyaw_max)
+        residual = err - dyaw / 2
+        if abs(residual) > MAX_TURN_WHILE_MOVING:
+            chord = 0.0
+        else:
+            frac = max(0.2, min(1.0, dist / slow_radius))
+            # Brake gently (a hard stop pitches the vehicle and throws the nadir view off target).
+            v_brake = math.sqrt(2.0 * BRAKE_M_S2 * max(dist - 0.5, 0.0))
+            chord = max(0.0, min(speed * frac, v_brake, dist * math.cos(residual)))
+            if alt < alt_des - 8.0:
+                chord = min(chord, 1.0)  # climb first
+        dx, dz, dyaw = spec.clip(chord / _sinc(dyaw / 2), dz, dyaw)
+        return Waypoint(dx, dz, dyaw)
+
+    def _smooth(self, wp: Waypoint) -> Waypoint:
+        """Limit the change of forward speed between steps (smooth attitude, steady cameras)."""
+        last = self._s.last_dx
+        dx = min(max(wp.dx, last - BRAKE_M_S2 * self.spec.period_s), last + ACCEL_M_S2 * self.spec.period_s)
+        self._s.last_dx = dx
+        return Waypoint(dx, wp.dz, wp.dyaw)
+
+    def _search(self, obs: Observation) -> tuple[Waypoint, str]:
+        s = self._s
+        pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
+        if not s.plan:
+            s.plan, s.plan_kind = self._make_plan(obs)
+        # Scan on the spot first when there is no hint (the front camera sees ~200 m around).
+        if s.plan_kind == "square" and s.scan_steps < 8 and obs.prior is None:
+            s.scan_steps += 1
+            dz = min(max(float(obs.altitude_m) - CRUISE_ALT_M, self.spec.dz_min), self.spec.dz_max)
+            return Waypoint(0.0, dz, self.spec.dyaw_max), "scan"
+        if obs.prior is not None and obs.prior.distance_m is not None and s.plan_kind != "prior-square":
+            # Fly toward the rough target until close, then switch to a square around it.
+            if obs.prior.distance_m > WAYPOINT_REACHED_M:
+                fwd = obs.prior.distance_m * math.cos(obs.prior.eta_rad)
+                right = obs.prior.distance_m * math.sin(obs.prior.eta_rad)
+                return self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=1.0), "search-prior"
+            s.plan = expanding_square((pn, pe), 60.0, 10)
+            s.plan_kind = "prior-square"
+        if obs.prior is not None and obs.prior.distance_m is None and s.plan_kind == "square":
+            # Bearing-only prior from the mission spec: same as a compass word.
+            s.compass = _wrap(obs.yaw_rad + obs.prior.eta_rad)
+            s.plan, s.plan_kind = self._make_plan(obs)
+        while s.plan and math.hypot(s.plan[0][0] - pn, s.plan[0][1] - pe) < WAYPOINT_REACHED_M:
+            s.plan.pop(0)
+        if not s.plan:
+            s.plan = expanding_square((pn, pe), SEARCH_LANE_M, 12)
+            s.plan_kind = "square-again"
+        fwd, right = _to_body(obs, *s.plan[0])
+        return self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=1.0), f"search-{s.plan_kind}"
+
+    def _make_plan(self, obs: Observation) -> tuple[list[tuple[float, float]], str]:
+        s = self._s
+        pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
+        if s.compass is not None:
+            # The target is somewhere in a 45 deg sector along the bearing, 50-400 m out: fly out
+            # along the bearing, then back along lanes offset to either side.
+            b = s.compass
+            u = (math.cos(b), math.sin(b))
+            v = (-math.sin(b), math.cos(b))
+            pts = []
+            for along, side in ((420.0, 0.0), (380.0, 120.0), (120.0, 60.0), (120.0, -60.0), (380.0, -120.0)):
+                pts.append((pn + along * u[0] + side * v[0], pe + along * u[1] + side * v[1]))
+            return pts, "compass"
+        return expanding_square((pn, pe), SEARCH_LANE_M, 12), "square"

@@ -1,0 +1,219 @@
+"""Landing checks: a policy's stop lands only on what a detector beside it has confirmed below.
+
+FreqNav's remaining failures are landings on a same-colour object of another category (a red car
+taken for the red truck): its features do not bind size to the category word. The colour baseline
+(flightapp/policies/baseline/policy.py) measures each blob in the nadir view in metres and rejects the wrong
+footprint. The colour check runs that perception on every observation the policy sees and keeps its
+candidate map; when the policy asks to stop, the runner lands only if the check has confirmed the
+named object within CONFIRM_RADIUS_M of the vehicle, and otherwise flies on (the policy is asked
+again, and during a search the lead it was following is dropped once it has hovered there long
+enough). The learned check decides the same question with a trained network (flightapp/policies/landing/verifier.py)
+instead of hand-written rules. A check vetoes; the learned one can also say where it has confirmed the
+target, and after refused stops the runner moves the prior's area there (flightapp/flight/runner.py). When
+to stop stays the policy's.
+
+It reads only the observation (images, instruction, own state), never the world.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from flightapp.common.paths import CHECKPOINT_DIR
+from flightapp.policies.baseline.policy import ColourBaselinePolicy, accepted_goal
+from flightapp.policies.protocol import Observation
+
+if TYPE_CHECKING:  # the verifier needs torch; the colour check and the baseline do not
+    from flightapp.policies.landing.verifier import Reading, Verdict
+
+LANDING_CHECKS = ("colour", "learned", "none")
+DEFAULT_VERIFIER = str(CHECKPOINT_DIR / "verifier")
+CONFIRM_RADIUS_M = 8.0  # a stop this far from the confirmed object is refused (success is within 20 m)
+
+
+class LandingCheck(Protocol):
+    name: str
+    # Whether the runner may move the policy's prior after refused stops: to confirmed_spot(), or while
+    # there is none, to where the policy also sees the target away from the refused spots.
+    redirects: bool
+
+    def reset(self, instruction: str) -> str | None:
+        """Start a mission; a line for the flight log if the check will not judge this instruction."""
+        ...
+
+    def observe(self, obs: Observation) -> None:
+        """Take one observation (every one the policy is shown, so the evidence builds up on the approach)."""
+        ...
+
+    def confirms(self, north_m: float, east_m: float) -> bool:
+        """Whether the named object is confirmed at this ground point (local north/east, m)."""
+        ...
+
+    def confirmed_spot(self) -> tuple[float, float] | None:
+        """A ground point (north, east) where a stop would be confirmed, for the runner to send the policy
+        to after refused stops; None: nowhere yet, or the check leaves where to fly to the policy."""
+        ...
+
+    def explain(self, north_m: float, east_m: float) -> str:
+        """What the check has seen at this ground point, in a few words for the flight log's refusal event."""
+        ...
+
+
+class ColourLandingCheck:
+    """The colour baseline's detector and candidate map (not its flying) as a landing check."""
+
+    name = "colour"
+    # freqnav-assisted hands FreqNav the baseline's confirmed object itself (flightapp/policies/assisted/policy.py);
+    # this check leaves where to fly to the policy, so its rows stay as they were measured
+    redirects = False
+
+    def __init__(self) -> None:
+        self._baseline = ColourBaselinePolicy()
+        self._confirmed: tuple[float, float] | None = None
+
+    def reset(self, instruction: str) -> str | None:
+        self._baseline.reset(instruction)
+        self._confirmed = None
+        return None
+
+    def observe(self, obs: Observation) -> None:
+        # The baseline would pull its choice of candidate toward the prior's area; during a search that
+        # area is only the pattern's next point, so it is shown no prior (a compass word in the
+        # instruction it reads itself).
+        self._confirmed = accepted_goal(self._baseline.predict(replace(obs, prior=None)).info)
+
+    def confirms(self, north_m: float, east_m: float) -> bool:
+        return is_confirmed_at(self._confirmed, north_m, east_m)
+
+    def explain(self, north_m: float, east_m: float) -> str:
+        if self._confirmed is None:
+            return "no object of the named colour and size confirmed yet"
+        d = math.hypot(self._confirmed[0] - north_m, self._confirmed[1] - east_m)
+        return f"the confirmed one is {d:.0f} m away (within {CONFIRM_RADIUS_M:.0f} m lands)"
+
+    def confirmed_spot(self) -> tuple[float, float] | None:
+        return None  # not redirects
+
+
+class LearnedLandingCheck:
+    """The learned verifier (flightapp/policies/landing/verifier.py) on every down view from a nearly level vehicle: a stop
+    lands where the views taken within VIEW_RADIUS_M of it, their reads averaged, show an object of the
+    named colour and category. A word the verifier never learnt is judged by its attribute head (the read
+    colour and size against the colour and size lexicons); an instruction naming a word it can judge
+    neither way is not judged: every stop lands, as with no check."""
+
+    name = "learned"
+    redirects = True
+    VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
+    ALTITUDE_RANGE_M = (6.0, 30.0)  # as it was taught (flightapp/training/verifier_train.py)
+    MAX_SPEED_M_S = 6.0  # the airframe leans ~1 deg per m/s (taught up to 4 deg; a few more move the view ~1 m)
+    # One view that matches is not yet a place to send the policy to; views of one fly-over lie ~5 m apart
+    # (5 m/s, one a second), so its neighbours are sought wider than VIEW_RADIUS_M.
+    SPOT_MIN_VIEWS = 2
+    SPOT_RADIUS_M = 8.0
+
+    def __init__(self, path: str | None = None) -> None:
+        from flightapp.policies.landing.verifier import DEFAULT_THRESHOLD, load_verifier
+
+        self._model = load_verifier(path or DEFAULT_VERIFIER)
+        self._threshold = DEFAULT_THRESHOLD
+        self._words: tuple[str, str] = ("", "")
+        self._judged = True
+        self._records: list[tuple[float, float, Reading]] = []  # (north, east) of each view, what it read
+
+    def reset(self, instruction: str) -> str | None:
+        from flightapp.policies.landing.verifier import judges_words
+        from sim.scenario import parse_target
+
+        colour, category = parse_target(instruction)
+        self._words = (colour or "", category or "")
+        self._judged = judges_words(self._model.config, *self._words)
+        self._records = []
+        if self._judged:
+            return None
+        return (f"the learned landing check does not judge {' '.join(w for w in self._words if w)!r}: "
+                "the verifier neither learnt a word of it nor can read it against a lexicon, "
+                "so the policy's stops land unchecked")
+
+    def observe(self, obs: Observation) -> None:
+        from flightapp.policies.landing.verifier import read_views
+
+        lo, hi = self.ALTITUDE_RANGE_M
+        speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
+        if not (self._judged and lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
+            return
+        r = read_views(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
+        self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), r))
+
+    def _mean_verdict(self, indices: Sequence[int]) -> Verdict:
+        """The verdict of these views' reads averaged (flightapp/policies/landing/verifier.py mean_reading)."""
+        from flightapp.policies.landing.verifier import judge, mean_reading
+
+        return judge(self._model.config, mean_reading([self._records[j][2] for j in indices]), *self._words)
+
+    def confirms(self, north_m: float, east_m: float) -> bool:
+        if not self._judged:
+            return True
+        near = self._near(north_m, east_m)
+        return bool(near) and self._mean_verdict(near).matches(self._threshold)
+
+    def explain(self, north_m: float, east_m: float) -> str:
+        near = self._near(north_m, east_m)
+        if not near:
+            lo, hi = self.ALTITUDE_RANGE_M
+            return (f"no down view within {self.VIEW_RADIUS_M:.0f} m read from {lo:.0f}-{hi:.0f} m up "
+                    f"at <= {self.MAX_SPEED_M_S:.0f} m/s")
+        v = self._mean_verdict(near)
+        words = [("an object", v.something), (self._words[1], v.category), (self._words[0], v.colour)]
+        read = ", ".join(f"{w} {p:.2f}" for w, p in words if p is not None)
+        return f"{len(near)} views within {self.VIEW_RADIUS_M:.0f} m read {read}; bar {self._threshold:.2f}"
+
+    def _near(self, north_m: float, east_m: float) -> list[int]:
+        """The records of the views taken within VIEW_RADIUS_M of this ground point."""
+        return [j for j, (n, e, _) in enumerate(self._records)
+                if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
+
+    def confirmed_spot(self) -> tuple[float, float] | None:
+        """Of the views that match on their own, the ground point of the one whose neighbours (within
+        SPOT_RADIUS_M, SPOT_MIN_VIEWS at least) match most surely: their least probable judged word is
+        highest there."""
+        from flightapp.policies.landing.verifier import judge
+
+        if not self._judged or not self._records:
+            return None
+        points = np.array([(n, e) for n, e, _ in self._records])
+        best, best_p = None, 0.0
+        for n, e, r in self._records:
+            if not judge(self._model.config, r, *self._words).matches(self._threshold):
+                continue
+            near = np.flatnonzero(np.hypot(points[:, 0] - n, points[:, 1] - e) <= self.SPOT_RADIUS_M)
+            if len(near) < self.SPOT_MIN_VIEWS:
+                continue
+            mean = self._mean_verdict(near.tolist())
+            p = min(q for q in (mean.something, mean.category, mean.colour) if q is not None)
+            if mean.matches(self._threshold) and p > best_p:
+                best, best_p = (n, e), p
+        return best
+
+
+def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float) -> bool:
+    """Whether a confirmed object (north, east; None: none yet) lies within CONFIRM_RADIUS_M of this point."""
+    if confirmed is None:
+        return False
+    return math.hypot(confirmed[0] - north_m, confirmed[1] - east_m) <= CONFIRM_RADIUS_M
+
+
+def make_landing_check(name: str) -> LandingCheck | None:
+    """A landing check by name ("none": the policy's stop lands as it is)."""
+    if name == "colour":
+        return ColourLandingCheck()
+    if name == "learned":
+        return LearnedLandingCheck()
+    if name == "none":
+        return None
+    raise ValueError(f"unknown landing check {name!r} (choose from {', '.join(LANDING_CHECKS)})")
