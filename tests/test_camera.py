@@ -204,3 +204,15 @@ def test_render_is_deterministic_and_full_world_renders():
 def test_bench_camera_reports_fps():
     r = bench_camera(n_frames=40, ground_style="meadow")
     assert r["front_fps"] > 20 and r["down_fps"] > 20 and r["both_fps"] > 10
+
+
+def test_the_onboard_calibration_is_the_stub_the_simulator_renders():
+    # onboard code projects through flightapp.common.camera_model, never through sim.camera: the two must
+    # describe the same cameras exactly, or every ground fix is off
+    from flightapp.common import camera_model as onboard
+    from sim import camera as stub
+
+    for ours, theirs in ((onboard.FRONT_CAMERA, stub.FRONT_CAMERA), (onboard.DOWN_CAMERA, stub.DOWN_CAMERA)):
+        assert (ours.name, ours.width, ours.height) == (theirs.name, theirs.width, theirs.height)
+        assert (ours.fx, ours.fy, ours.cx, ours.cy) == (theirs.fx, theirs.fy, theirs.cx, theirs.cy)
+        assert np.array_equal(ours.R_body_cam, theirs.R_body_cam)

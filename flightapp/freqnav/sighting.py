@@ -16,8 +16,8 @@ import math
 
 import numpy as np
 
+from flightapp.common.camera_model import DOWN_CAMERA, FRONT_CAMERA, CameraModel
 from mission.leads import MAX_SIGHTINGS, REJECTED_M, SIGHT_MAX_RANGE_M, SIGHT_PROB, Sighting
-from sim.camera import DOWN_CAMERA, FRONT_CAMERA, CameraModel
 
 MIN_RAY_DOWN = 0.05  # rays flatter than this (about 3 deg below the horizon) have no ground fix
 

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from sim.camera import DOWN_CAMERA
+from flightapp.common.camera_model import DOWN_CAMERA
 
 GROUND_M_PER_PX = 0.25  # metric view resolution: a car is ~18 px long, a bus ~48
 VIEW_PX = 128  # 32 m of ground about the nadir: FreqNav stops a median 5-6 m from an object's centre
