@@ -22,18 +22,45 @@ from dataclasses import dataclass, field
 
 from mission.spec import RoughTarget
 
-SIGHT_PROB = 0.3  # a mask peak below this is not a sighting (a truck 80 m out scores ~0.3-0.5)
-SIGHT_MAX_RANGE_M = 120.0  # front-view fixes farther out are too coarse (one mask row spans tens of m)
-LEAD_GATE_M = 30.0  # sightings of one object fall within this of each other
-LEAD_CONFIRM = 2  # consecutive agreeing sightings to follow one
-LEAD_AREA_RADIUS_M = 40.0  # the prior's area radius, as in training
-LEAD_PATIENCE_STEPS = 8  # answers without a supporting sighting before the lead is dropped
-LEAD_OVERHEAD_M = 15.0
-LEAD_OVERHEAD_STEPS = 20  # answers this close to the lead without a stop: the policy does not want it
-REJECTED_M = 25.0  # sightings this close to a dropped lead or a refused stop are ignored
-LEAD_EVENT = "following a sighting"  # how a lead's event begins (flightapp review counts them)
-MAX_SIGHTINGS = 4  # places per answer (flightapp/freqnav/sighting.py mask_sightings)
-NEAR_WEIGHT, FAR_WEIGHT = 0.6, 0.3  # how far a new sighting moves the lead: nadir fixes are sharper
+# Event kinds for the flight log: the values of flightapp/logs/schema.py EventKind, which this pure
+# module cannot import.
+LEAD_STARTED = "lead_started"
+LEAD_DROPPED = "lead_dropped"
+
+
+@dataclass(frozen=True)
+class LeadsConfig:
+    """The lead tracker's tuning, and how the policy's target mask becomes sightings for it
+    (flightapp/freqnav/sighting.py): mission TOML ``[config.leads]``."""
+
+    #: A mask cell scoring below this is not a sighting (a truck 80 m out scores ~0.3-0.5).
+    sight_prob: float = 0.3
+    #: Ground fixes farther out than this (m) are too coarse to follow: one mask row spans tens of metres.
+    sight_max_range_m: float = 120.0
+    #: A cell's ray must point at least this far down (z of the unit-less body ray, about 3 deg below
+    #: the horizon) to have a ground fix at all.
+    sight_min_ray_down: float = 0.05
+    #: At most this many places seen per answer, surest first.
+    max_sightings: int = 4
+    #: Sightings of one object fall within this distance (m) of each other.
+    gate_m: float = 30.0
+    #: Consecutive agreeing sightings that start a lead during a search.
+    confirm_sightings: int = 2
+    #: Radius (m) of the prior's area around a lead, as in training.
+    area_radius_m: float = 40.0
+    #: Answers without a supporting sighting before a lead is dropped.
+    patience_steps: int = 8
+    #: Within this distance (m) of a lead the vehicle is over it.
+    overhead_m: float = 15.0
+    #: Answers over a lead without a stop before it is dropped: the policy does not want it.
+    overhead_steps: int = 20
+    #: Sightings within this distance (m) of a dropped lead or a refused stop are ignored; places seen
+    #: in one answer are at least this far apart.
+    rejected_m: float = 25.0
+    #: Fraction of the way a down-view sighting moves the lead toward it (nadir fixes are sharp).
+    down_view_weight: float = 0.6
+    #: Fraction of the way a front-view sighting moves the lead toward it.
+    front_view_weight: float = 0.3
 
 
 @dataclass(frozen=True)
@@ -44,6 +71,15 @@ class Sighting:
     east_m: float
     prob: float
     view: str  # "front" or "down"
+
+
+@dataclass(frozen=True)
+class LeadEvent:
+    """A lead started or dropped, for the flight log: its kind, a line for people, and its fields."""
+
+    kind: str  # LEAD_STARTED or LEAD_DROPPED
+    text: str
+    fields: dict[str, object]
 
 
 @dataclass
@@ -58,6 +94,7 @@ class Lead:
 class LeadTracker:
     """Turns the policy's sightings into at most one lead at a time; `update` once per answer."""
 
+    config: LeadsConfig = LeadsConfig()
     lead: Lead | None = None
     rejected: list[tuple[float, float]] = field(default_factory=list)
     _candidate: Sighting | None = None
@@ -67,30 +104,34 @@ class LeadTracker:
         """The lead as a rough target area for the prior, or None while there is none."""
         if self.lead is None:
             return None
-        return RoughTarget(north_m=self.lead.north_m, east_m=self.lead.east_m, radius_m=LEAD_AREA_RADIUS_M)
+        return RoughTarget(north_m=self.lead.north_m, east_m=self.lead.east_m,
+                           radius_m=self.config.area_radius_m)
 
     def update(self, sightings: Sequence[Sighting], north_m: float, east_m: float,
-               confirm: int = LEAD_CONFIRM) -> str | None:
+               confirm: int | None = None) -> LeadEvent | None:
         """Take one answer's sightings (surest first; none: nothing seen) at the vehicle's position: the
-        first usable one counts, and ``confirm`` agreeing ones in a row start a lead. Returns an event
-        text when a lead starts or is dropped."""
+        first usable one counts, and ``confirm`` agreeing ones in a row (default: the config's
+        confirm_sightings) start a lead. Returns the event when a lead starts or is dropped."""
+        cfg = self.config
+        if confirm is None:
+            confirm = cfg.confirm_sightings
         s = next((x for x in sightings if self._usable(x, north_m, east_m)), None)
         if self.lead is None:
             return self._confirm(s, confirm)
         lead = self.lead
-        if s is not None and math.dist((s.north_m, s.east_m), (lead.north_m, lead.east_m)) < LEAD_GATE_M:
-            w = NEAR_WEIGHT if s.view == "down" else FAR_WEIGHT
+        if s is not None and math.dist((s.north_m, s.east_m), (lead.north_m, lead.east_m)) < cfg.gate_m:
+            w = cfg.down_view_weight if s.view == "down" else cfg.front_view_weight
             lead.north_m += w * (s.north_m - lead.north_m)
             lead.east_m += w * (s.east_m - lead.east_m)
             lead.missed = 0
         else:
             lead.missed += 1
-        close = math.dist((north_m, east_m), (lead.north_m, lead.east_m)) < LEAD_OVERHEAD_M
+        close = math.dist((north_m, east_m), (lead.north_m, lead.east_m)) < cfg.overhead_m
         lead.overhead = lead.overhead + 1 if close else 0
-        if lead.missed >= LEAD_PATIENCE_STEPS:
-            return self._drop(f"not seen for {lead.missed} answers")
-        if lead.overhead >= LEAD_OVERHEAD_STEPS:
-            return self._drop(f"{lead.overhead} answers over it without a stop")
+        if lead.missed >= cfg.patience_steps:
+            return self._drop(f"not seen for {lead.missed} answers", "unseen", lead.missed)
+        if lead.overhead >= cfg.overhead_steps:
+            return self._drop(f"{lead.overhead} answers over it without a stop", "no_stop", lead.overhead)
         return None
 
     def refuse(self, north_m: float, east_m: float) -> None:
@@ -98,18 +139,19 @@ class LeadTracker:
         self.rejected.append((north_m, east_m))
 
     def _usable(self, s: Sighting, north_m: float, east_m: float) -> bool:
-        if not (s.prob >= SIGHT_PROB and math.isfinite(s.north_m) and math.isfinite(s.east_m)):
+        cfg = self.config
+        if not (s.prob >= cfg.sight_prob and math.isfinite(s.north_m) and math.isfinite(s.east_m)):
             return False
-        if math.dist((s.north_m, s.east_m), (north_m, east_m)) > SIGHT_MAX_RANGE_M:
+        if math.dist((s.north_m, s.east_m), (north_m, east_m)) > cfg.sight_max_range_m:
             return False
-        return all(math.dist((s.north_m, s.east_m), (n, e)) >= REJECTED_M for n, e in self.rejected)
+        return all(math.dist((s.north_m, s.east_m), (n, e)) >= cfg.rejected_m for n, e in self.rejected)
 
-    def _confirm(self, s: Sighting | None, confirm: int) -> str | None:
+    def _confirm(self, s: Sighting | None, confirm: int) -> LeadEvent | None:
         c = self._candidate
         if s is None:
             self._candidate, self._agreeing = None, 0
             return None
-        if c is not None and math.dist((s.north_m, s.east_m), (c.north_m, c.east_m)) < LEAD_GATE_M:
+        if c is not None and math.dist((s.north_m, s.east_m), (c.north_m, c.east_m)) < self.config.gate_m:
             self._agreeing += 1
             s = Sighting((c.north_m + s.north_m) / 2, (c.east_m + s.east_m) / 2, s.prob, s.view)
         else:
@@ -119,12 +161,17 @@ class LeadTracker:
             return None
         self.lead = Lead(s.north_m, s.east_m)
         self._candidate, self._agreeing = None, 0
-        return (f"{LEAD_EVENT} of the target at ({s.north_m:.0f}, {s.east_m:.0f}) m "
-                f"({s.view} view, p={s.prob:.2f})")
+        return LeadEvent(LEAD_STARTED,
+                         f"following a sighting of the target at ({s.north_m:.0f}, {s.east_m:.0f}) m "
+                         f"({s.view} view, p={s.prob:.2f})",
+                         {"north_m": s.north_m, "east_m": s.east_m, "view": s.view, "prob": s.prob})
 
-    def _drop(self, why: str) -> str:
+    def _drop(self, why: str, reason: str, answers: int) -> LeadEvent:
+        """reason: "unseen" (not seen for `answers` answers) or "no_stop" (`answers` answers over it)."""
         assert self.lead is not None
         n, e = self.lead.north_m, self.lead.east_m
         self.rejected.append((n, e))
         self.lead = None
-        return f"sighting at ({n:.0f}, {e:.0f}) m dropped: {why}; back to the search pattern"
+        return LeadEvent(LEAD_DROPPED,
+                         f"sighting at ({n:.0f}, {e:.0f}) m dropped: {why}; back to the search pattern",
+                         {"north_m": n, "east_m": e, "reason": reason, "answers": answers})

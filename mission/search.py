@@ -16,7 +16,9 @@ from dataclasses import dataclass, field
 
 from mission.spec import RoughTarget
 
-SEARCH_LANE_M = 80.0  # spacing of the expanding square's legs (well inside the front camera's range)
+# Spacing of the legs of the expanding square the prior follows (well inside the front camera's range);
+# the colour baseline flies a square of its own (BaselineConfig.search_square_lane_m).
+SQUARE_LANE_M = 80.0
 SEARCH_AREA_RADIUS_M = 40.0  # radius given with each search point (the prior's area, as in training)
 POINT_SPACING_M = 40.0  # search points along each leg: the vehicle is always about inside the current area
 POINT_REACHED_M = 25.0
@@ -80,7 +82,7 @@ class SearchPlan:
     """The search points still to visit; `prior_target` gives the current one as a rough target."""
 
     points: list[tuple[float, float]]
-    lane_m: float = SEARCH_LANE_M
+    lane_m: float = SQUARE_LANE_M
     radius_m: float = SEARCH_AREA_RADIUS_M
     reached_m: float = POINT_REACHED_M
     visited: int = field(default=0)
@@ -92,7 +94,7 @@ class SearchPlan:
         expanding square whose first leg is along the vehicle's heading."""
         here = (north_m, east_m)
         corners = (sector_sweep(here, bearing_rad) if bearing_rad is not None
-                   else expanding_square(here, SEARCH_LANE_M, SQUARE_LEGS, yaw_rad))
+                   else expanding_square(here, SQUARE_LANE_M, SQUARE_LEGS, yaw_rad))
         return cls(densify(here, corners, POINT_SPACING_M))
 
     def prior_target(self, north_m: float, east_m: float) -> RoughTarget:

@@ -15,7 +15,13 @@ Loaded from / saved to TOML::
     [timeouts]                      # Timeouts fields
     [thresholds]                    # Thresholds fields
 
-Every key is optional except ``instruction``; unknown keys and wrong types are errors.
+    [config.baseline]               # a component's tuning, e.g. the colour baseline's
+    cruise_alt_m = 30.0
+
+Every key is optional except ``instruction``; unknown keys and wrong types are errors. The
+``[config.<component>]`` tables are kept as written (numbers, bools and strings): the flight app checks
+them against the component's dataclass (flightapp/policies/overrides.py; this module imports nothing of
+it).
 """
 
 from __future__ import annotations
@@ -37,6 +43,9 @@ from mission.state_machine import AbortAction, StateMachineConfig
 
 class MissionSpecError(ValueError):
     """An invalid mission spec; the message is one line, fit for the operator."""
+
+
+ConfigValue = float | int | bool | str  # a value in a [config.<component>] table
 
 
 # Words that can make up an instruction without naming anything to land on.
@@ -145,6 +154,8 @@ class MissionSpec:
     envelope: EnvelopeLimits = field(default_factory=EnvelopeLimits)
     timeouts: Timeouts = field(default_factory=Timeouts)
     thresholds: Thresholds = field(default_factory=Thresholds)
+    # [config.<component>] tables: component name -> field name -> value
+    config: dict[str, dict[str, ConfigValue]] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "instruction", validate_instruction(self.instruction))
@@ -187,6 +198,8 @@ class MissionSpec:
         doc["envelope"] = self.envelope.to_table()
         doc["timeouts"] = _to_table(self.timeouts)
         doc["thresholds"] = _to_table(self.thresholds)
+        if self.config:
+            doc["config"] = {name: dict(table) for name, table in self.config.items()}
         return doc
 
     @classmethod
@@ -199,6 +212,7 @@ class MissionSpec:
             "envelope",
             "timeouts",
             "thresholds",
+            "config",
         }
         unknown = sorted(set(doc) - known)
         if unknown:
@@ -226,6 +240,8 @@ class MissionSpec:
             kwargs["timeouts"] = _from_table(Timeouts, doc["timeouts"], "timeouts")
         if "thresholds" in doc:
             kwargs["thresholds"] = _from_table(Thresholds, doc["thresholds"], "thresholds")
+        if "config" in doc:
+            kwargs["config"] = _config_tables(doc["config"])
         return cls(**kwargs)
 
     def to_toml(self) -> str:
@@ -289,6 +305,24 @@ def _from_table(cls: type, table: Any, section: str) -> Any:
         kind = next(a for a in typing.get_args(hints[key]) or (hints[key],) if a is not type(None))
         kwargs[key] = _typed(value, kind, f"{section}.{key}")
     return cls(**kwargs)
+
+
+def _config_tables(doc: Any) -> dict[str, dict[str, ConfigValue]]:
+    """The [config.<component>] tables as written, checked only for their shape: tables of numbers,
+    bools and strings."""
+    if not isinstance(doc, dict):
+        raise MissionSpecError(f"config must be [config.<component>] tables, got {type(doc).__name__}")
+    tables: dict[str, dict[str, ConfigValue]] = {}
+    for name, table in doc.items():
+        if not isinstance(table, dict):
+            raise MissionSpecError(f"config.{name} must be a table ([config.{name}]), got "
+                                   f"{type(table).__name__} {_short(table)}")
+        for key, value in table.items():
+            if not isinstance(value, (bool, int, float, str)):
+                raise MissionSpecError(f"config.{name}.{key} must be a number, bool or string, got "
+                                       f"{type(value).__name__} {_short(value)}")
+        tables[str(name)] = dict(table)
+    return tables
 
 
 def _to_table(obj: Any) -> dict[str, Any]:

@@ -16,12 +16,9 @@ from flightapp.cli import mission as mission_cli
 from flightapp.flight.runner import MissionRunner, RunnerConfig
 from flightapp.logs.reader import read_messages
 from flightapp.logs.writer import FlightLog
-from flightapp.policies.assisted.policy import (
-    DESCENT_HANDOVER_ALT_M,
-    HANDOVER_PATIENCE,
-    STUCK_STOPS,
-    SearchAssistedPolicy,
-)
+from flightapp.policies.assisted.config import AssistedConfig
+from flightapp.policies.assisted.policy import SearchAssistedPolicy
+from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.landing.checks import make_landing_check
 from flightapp.policies.protocol import Observation, PolicyResult
 from flightapp.policies.registry import make_policy
@@ -32,6 +29,8 @@ from mission.spec import MissionSpec, RoughTarget, Timeouts, direction_prior
 from sim.scenario import default_scenario
 from sim.sitl import scenario_vehicle_kwargs
 from sim.vehicle import SimVehicle
+
+ASSISTED = AssistedConfig()
 
 
 def _start_observation(prior_target: RoughTarget | None) -> Observation:
@@ -117,9 +116,10 @@ def test_when_freqnav_does_not_stop_on_the_confirmed_target_the_baseline_lands_o
     spec = MissionSpec("land on the red truck", timeouts=Timeouts(max_steps=150))
     flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.0)), spec, tmp_path)
     first = flying.index("freqnav")
-    # FreqNav had its HANDOVER_PATIENCE answers over the confirmed truck; then the baseline flew and landed.
-    assert flying[first:first + HANDOVER_PATIENCE] == ["freqnav"] * HANDOVER_PATIENCE
-    assert set(flying[first + HANDOVER_PATIENCE:]) == {"baseline"} and miss_m < 5.0
+    # FreqNav had its handover_patience answers over the confirmed truck; then the baseline flew and landed.
+    patience = ASSISTED.handover_patience
+    assert flying[first:first + patience] == ["freqnav"] * patience
+    assert set(flying[first + patience:]) == {"baseline"} and miss_m < 5.0
 
 
 def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_finds_the_target_for_it(
@@ -127,12 +127,13 @@ def test_when_freqnav_keeps_stopping_on_what_is_not_confirmed_the_baseline_finds
     area = RoughTarget(north_m=130.0, east_m=75.0, radius_m=40.0)  # given: FreqNav flies from the start
     spec = MissionSpec("land on the red truck", rough_target=area, timeouts=Timeouts(max_steps=150))
     flying, miss_m = _fly(SearchAssistedPolicy(Scripted(0.9)), spec, tmp_path)
-    # Its stops over the start are refused; after STUCK_STOPS of them the baseline searches until it has
+    # Its stops over the start are refused; after stuck_stops of them the baseline searches until it has
     # confirmed the truck (and descends over it), then FreqNav flies again and its stop lands on the truck.
-    back = flying.index("freqnav", STUCK_STOPS)
-    searched = flying.index("descent", STUCK_STOPS) if "descent" in flying[:back] else back
-    assert flying[:STUCK_STOPS] == ["freqnav"] * STUCK_STOPS and searched > STUCK_STOPS
-    assert flying[STUCK_STOPS:back] == ["search"] * (searched - STUCK_STOPS) + ["descent"] * (back - searched)
+    stuck = ASSISTED.stuck_stops
+    back = flying.index("freqnav", stuck)
+    searched = flying.index("descent", stuck) if "descent" in flying[:back] else back
+    assert flying[:stuck] == ["freqnav"] * stuck and searched > stuck
+    assert flying[stuck:back] == ["search"] * (searched - stuck) + ["descent"] * (back - searched)
     assert flying[back:] == ["freqnav"] and miss_m < 8.0
 
 
@@ -144,6 +145,7 @@ class ScriptedSearch:
         self.accepted = accepted
         self.goal_ne = goal_ne
         self.calls = 0
+        self.config = BaselineConfig()  # the heights and radius freqnav-assisted reads from its baseline
 
     def reset(self, instruction: str) -> None:
         self.calls = 0
@@ -163,17 +165,19 @@ def _answers(policy: SearchAssistedPolicy, n: int) -> list[str]:
 
 def test_after_a_confirmation_every_freqnav_answer_counts_toward_the_fallback() -> None:
     policy = SearchAssistedPolicy(Scripted(0.0), search=ScriptedSearch(accepted=1))  # type: ignore[arg-type]
-    # The acceptance lapsed after one answer; FreqNav still gets only HANDOVER_PATIENCE answers in all.
-    assert _answers(policy, HANDOVER_PATIENCE + 3) == ["freqnav"] * HANDOVER_PATIENCE + ["baseline"] * 3
-    assert policy.flown == {"freqnav": HANDOVER_PATIENCE, "baseline": 3}
+    # The acceptance lapsed after one answer; FreqNav still gets only handover_patience answers in all.
+    patience = ASSISTED.handover_patience
+    assert _answers(policy, patience + 3) == ["freqnav"] * patience + ["baseline"] * 3
+    assert policy.flown == {"freqnav": patience, "baseline": 3}
 
 
 def test_stops_away_from_the_confirmed_object_hand_the_flight_to_the_baseline() -> None:
     # FreqNav hovers over the start asking to stop, 30 m from what the baseline confirmed: after
-    # STUCK_STOPS of them the baseline flies the rest (it does not search: it has its target).
+    # stuck_stops of them the baseline flies the rest (it does not search: it has its target).
     search = ScriptedSearch(accepted=None)
     policy = SearchAssistedPolicy(Scripted(0.9), search=search)  # type: ignore[arg-type]
-    assert _answers(policy, STUCK_STOPS + 3) == ["freqnav"] * STUCK_STOPS + ["baseline"] * 3
+    stuck = ASSISTED.stuck_stops
+    assert _answers(policy, stuck + 3) == ["freqnav"] * stuck + ["baseline"] * 3
 
 
 def test_over_a_confirmed_object_the_baseline_brings_the_vehicle_down_before_freqnav_decides() -> None:
@@ -186,8 +190,8 @@ def test_over_a_confirmed_object_the_baseline_brings_the_vehicle_down_before_fre
     descent = policy.predict(high)
     assert descent.info["flying"] == "descent" and descent.stop_prob == 0.0
     assert descent.waypoint == Waypoint(1.0, -1.5, 0.0)  # the baseline's own waypoint
-    low = replace(high, step=1, altitude_m=DESCENT_HANDOVER_ALT_M - 0.5,
-                  position_ned=np.array([0.0, 0.0, -(DESCENT_HANDOVER_ALT_M - 0.5)]))
+    low = replace(high, step=1, altitude_m=policy.descent_handover_alt_m - 0.5,
+                  position_ned=np.array([0.0, 0.0, -(policy.descent_handover_alt_m - 0.5)]))
     answer = policy.predict(low)
     assert answer.info["flying"] == "freqnav" and answer.stop_prob == 0.9
     # Far from the confirmed object, FreqNav flies at any height (its prior on the object).

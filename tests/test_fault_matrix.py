@@ -49,8 +49,8 @@ def test_the_matrix_covers_every_fault_the_issue_names() -> None:
 def test_faults_cli_prints_the_table_and_rejects_unknown_faults(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     import json
 
+    from flightapp.cli.faults import main
     from flightapp.common.errors import UserError
-    from flightapp.evaluation.fault_matrix import main
 
     with pytest.raises(UserError, match="unknown fault"):
         main(["--only", "meteor_strike"])

@@ -334,3 +334,12 @@ def test_category_loss_is_a_softmax_over_the_cells_that_show_one_category() -> N
     right[0, 3, 4, 2] = 20.0
     assert float(category_loss(right, labels, valid)) < 1e-6
     assert float(category_loss(right, labels, torch.tensor([False, False]))) == 0.0
+
+
+def test_the_category_head_classes_are_the_seen_split_s_categories():
+    # the model's config names its classes itself (onboard code never reads the simulator's tables);
+    # training labels them from the split, and the two must agree
+    from flightapp.freqnav.config import FreqNavConfig
+    from flightapp.training.referents import CATEGORY_CLASSES
+
+    assert FreqNavConfig().category_classes == CATEGORY_CLASSES

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from flightapp.flight.runner import MissionResult, MissionRunner, RunnerConfig
-from flightapp.logs.reader import read_messages
+from flightapp.logs.reader import LoggedEvent, read_events
+from flightapp.logs.schema import EventKind
 from flightapp.logs.writer import FlightLog
 from flightapp.policies.landing.checks import (
     DEFAULT_VERIFIER,
@@ -119,7 +120,7 @@ def _assert_landed_on(result: MissionResult, obj: WorldObject, within_m: float) 
 
 def _fly_to(goal: tuple[float, float], check: str | LandingCheck, tmp_path: Path,
             instruction: str = "land on the red truck", policy: GoAndStop | None = None,
-            max_steps: int = 110) -> tuple[MissionResult, str]:
+            max_steps: int = 110) -> tuple[MissionResult, list[LoggedEvent]]:
     scenario = default_scenario()
     sim = SimVehicle(seed=0, **scenario_vehicle_kwargs(scenario))
     log = FlightLog.open(tmp_path, f"check-{check if isinstance(check, str) else check.name}")
@@ -132,7 +133,12 @@ def _fly_to(goal: tuple[float, float], check: str | LandingCheck, tmp_path: Path
         result = asyncio.run(runner.run())
     finally:
         log.close()
-    return result, " ".join(m.data.message for m in read_messages(log.path, ["/events"]))
+    return result, list(read_events(log.path))
+
+
+def _of(events: list[LoggedEvent], kind: EventKind) -> list[dict]:
+    """The fields of each event of this kind."""
+    return [e.fields for e in events if e.kind == kind]
 
 
 @pytest.mark.parametrize("check", ["colour", "learned"])
@@ -143,16 +149,19 @@ def test_a_landing_check_refuses_a_stop_over_a_red_car_and_lets_one_over_the_tru
     unchecked, _ = _fly_to((car.north, car.east), "none", tmp_path)
     assert unchecked.landed and unchecked.policy_stopped
     refused, events = _fly_to((car.north, car.east), check, tmp_path)
-    assert not refused.landed and f"refused: the {check} landing check has not confirmed the target" in events
+    refusals = _of(events, EventKind.STOP_REFUSED)
+    assert not refused.landed and refusals and all(r["check"] == check for r in refusals)
+    assert all(math.dist((r["north_m"], r["east_m"]), (car.north, car.east)) < 10.0 for r in refusals)
     # the refusal says what the check saw there
+    seen = " ".join(r["detail"] for r in refusals)
     if check == "learned":
-        assert "views within 4 m read an object " in events
-        assert ", truck 0." in events and "; bar 0.30)" in events
+        assert "views within 4 m read an object " in seen
+        assert ", truck 0." in seen and "; bar 0.30" in seen
     else:
-        assert any(w in events for w in ("no object of the named colour and size confirmed yet",
-                                         "confirmed one is"))
+        assert any(w in seen for w in ("no object of the named colour and size confirmed yet",
+                                       "confirmed one is"))
     landed, events = _fly_to((truck.north, truck.east), check, tmp_path)
-    assert "refused" not in events
+    assert not _of(events, EventKind.STOP_REFUSED)
     _assert_landed_on(landed, truck, 5.0)
 
 
@@ -161,13 +170,16 @@ def test_after_refused_stops_the_learned_check_sends_the_policy_to_the_target_it
     truck, car = _truck_and_red_car()
     policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
     result, events = _fly_to((car.north, car.east), "learned", tmp_path, policy=policy, max_steps=170)
-    assert policy.passed and "refused" in events
-    assert "landing check confirmed the target at" in events and "the prior's area moves there" in events
+    assert policy.passed and _of(events, EventKind.STOP_REFUSED)
+    [handover] = _of(events, EventKind.HANDOVER)
+    spot = (handover["north_m"], handover["east_m"])
+    assert handover["check"] == "learned" and math.dist(spot, (truck.north, truck.east)) < math.dist(
+        spot, (car.north, car.east))
     _assert_landed_on(result, truck, 8.0)
     # the colour check leaves where to fly to the policy: it stays over the car, refused
     policy = PassThenStop((truck.north, truck.east), (car.north, car.east))
     result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
-    assert not result.landed and "refused" in events and "moves there" not in events
+    assert not result.landed and _of(events, EventKind.STOP_REFUSED) and not _of(events, EventKind.HANDOVER)
 
 
 def test_after_refused_stops_with_nothing_confirmed_the_policy_is_sent_where_its_mask_also_sees_the_target(
@@ -176,20 +188,22 @@ def test_after_refused_stops_with_nothing_confirmed_the_policy_is_sent_where_its
     policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
     result, events = _fly_to((car.north, car.east), "learned", tmp_path, policy=policy, max_steps=170)
     # the truck never passed under the vehicle: nothing confirmed, so the mask's other place is followed
-    assert "refused" in events and "landing check confirmed the target at" not in events
-    assert f"following a sighting of the target at ({truck.north:.0f}, {truck.east:.0f}) m" in events
+    assert _of(events, EventKind.STOP_REFUSED) and not _of(events, EventKind.HANDOVER)
+    [lead] = _of(events, EventKind.LEAD_STARTED)
+    assert abs(lead["north_m"] - truck.north) < 1.0 and abs(lead["east_m"] - truck.east) < 1.0
     _assert_landed_on(result, truck, 8.0)
     # the flight review counts the lead among the landing check's events
     from flightapp.logs.review import format_summary, summarise
 
     (log,) = tmp_path.glob("*-check-learned*.mcap")
     check = summarise(log)["landing_check"]
-    assert check["leads"] == 1 and check["refused"] == events.count(" refused: ") >= 3
+    assert check["leads"] == 1 and check["refused"] == len(_of(events, EventKind.STOP_REFUSED)) >= 3
     assert "1 lead(s) followed after them" in format_summary(summarise(log))
     # the colour check does not redirect the policy: it stays over the car, refused
     policy = SeesBoth((car.north, car.east), (truck.north, truck.east))
     result, events = _fly_to((car.north, car.east), "colour", tmp_path, policy=policy, max_steps=120)
-    assert not result.landed and "refused" in events and "following a sighting" not in events
+    assert not result.landed and _of(events, EventKind.STOP_REFUSED)
+    assert not _of(events, EventKind.LEAD_STARTED)
 
 
 def _without_attribute_head(tmp_path: Path) -> LearnedLandingCheck:
@@ -206,7 +220,8 @@ def test_without_an_attribute_head_the_learned_check_lets_a_stop_land_unchecked_
     result, events = _fly_to((car.north, car.east), _without_attribute_head(tmp_path), tmp_path,
                              "land on the silver car")
     assert result.landed and result.policy_stopped
-    assert "does not judge 'silver car'" in events and "refused" not in events
+    assert _of(events, EventKind.CHECK_INACTIVE) == [{"check": "learned"}]
+    assert not _of(events, EventKind.STOP_REFUSED)
 
 
 def test_the_learned_check_judges_a_held_out_colour_by_the_colour_it_reads(tmp_path: Path) -> None:
@@ -217,9 +232,10 @@ def test_the_learned_check_judges_a_held_out_colour_by_the_colour_it_reads(tmp_p
     silver = next(o for o in world.objects if o.category == "truck" and o.colour == "silver")
     assert red is not None and red.category == "truck"
     refused, events = _fly_to((red.north, red.east), "learned", tmp_path, "land on the silver truck")
-    assert not refused.landed and "refused" in events and "does not judge" not in events
+    assert not refused.landed and _of(events, EventKind.STOP_REFUSED)
+    assert not _of(events, EventKind.CHECK_INACTIVE)
     landed, events = _fly_to((silver.north, silver.east), "learned", tmp_path, "land on the silver truck")
-    assert landed.landed and landed.policy_stopped and "refused" not in events
+    assert landed.landed and landed.policy_stopped and not _of(events, EventKind.STOP_REFUSED)
 
 
 def test_the_learned_check_refuses_unseen_stops_and_abstains_on_words_it_never_learnt(tmp_path: Path) -> None:
@@ -244,7 +260,7 @@ def test_the_flight_review_lists_the_refused_stops_and_what_the_check_saw(tmp_pa
     result, events = _fly_to((car.north, car.east), "learned", tmp_path, max_steps=70)
     (log,) = tmp_path.glob("*.mcap")
     check = summarise(log)["landing_check"]
-    assert not result.landed and check["refused"] == events.count(" refused: ") >= 1
+    assert not result.landed and check["refused"] == len(_of(events, EventKind.STOP_REFUSED)) >= 1
     assert check["handovers"] == 0  # the truck was never under the vehicle: no spot to send it to
     assert check["leads"] == 0  # GoAndStop's answers carry no sightings
     text = format_summary(summarise(log))

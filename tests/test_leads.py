@@ -8,14 +8,15 @@ import numpy as np
 
 from flightapp.freqnav.sighting import mask_sighting, mask_sightings
 from mission.leads import (
-    LEAD_OVERHEAD_STEPS,
-    LEAD_PATIENCE_STEPS,
-    REJECTED_M,
-    SIGHT_PROB,
+    LEAD_DROPPED,
+    LEAD_STARTED,
+    LeadsConfig,
     LeadTracker,
     Sighting,
 )
 from sim.camera import DOWN_CAMERA, FRONT_CAMERA
+
+LEADS = LeadsConfig()
 
 
 def _s(n: float, e: float, p: float = 0.8, view: str = "front") -> tuple[Sighting]:
@@ -26,8 +27,9 @@ def _s(n: float, e: float, p: float = 0.8, view: str = "front") -> tuple[Sightin
 def test_two_agreeing_sightings_start_a_lead_at_their_mean() -> None:
     t = LeadTracker()
     assert t.update(_s(50.0, 10.0), 0.0, 0.0) is None and t.area() is None
-    text = t.update(_s(54.0, 14.0), 5.0, 0.0)
-    assert text is not None and "following" in text
+    event = t.update(_s(54.0, 14.0), 5.0, 0.0)
+    assert event is not None and event.kind == LEAD_STARTED
+    assert event.fields == {"north_m": 52.0, "east_m": 12.0, "view": "front", "prob": 0.8}
     area = t.area()
     assert area is not None and (area.north_m, area.east_m) == (52.0, 12.0) and area.radius_m == 40.0
 
@@ -35,8 +37,8 @@ def test_two_agreeing_sightings_start_a_lead_at_their_mean() -> None:
 def test_weak_far_or_scattered_sightings_start_nothing() -> None:
     t = LeadTracker()
     for k in range(6):
-        t.update(_s(50.0, 0.0, p=SIGHT_PROB - 0.05), 0.0, 0.0)
-        t.update(_s(300.0, 0.0), 0.0, 0.0)  # beyond SIGHT_MAX_RANGE_M
+        t.update(_s(50.0, 0.0, p=LEADS.sight_prob - 0.05), 0.0, 0.0)
+        t.update(_s(300.0, 0.0), 0.0, 0.0)  # beyond sight_max_range_m
         t.update(_s(40.0 + 60.0 * (k % 2), 0.0), 0.0, 0.0)  # alternating 60 m apart
     assert t.area() is None
     t.update((), 0.0, 0.0)
@@ -62,8 +64,10 @@ def test_an_unseen_lead_is_dropped_and_its_place_ignored_afterwards() -> None:
     t = LeadTracker()
     t.update(_s(50.0, 0.0), 0.0, 0.0)
     t.update(_s(50.0, 0.0), 0.0, 0.0)
-    texts = [t.update((), 0.0, 0.0) for _ in range(LEAD_PATIENCE_STEPS)]
-    assert texts[-1] is not None and "dropped" in texts[-1] and all(x is None for x in texts[:-1])
+    events = [t.update((), 0.0, 0.0) for _ in range(LEADS.patience_steps)]
+    assert all(x is None for x in events[:-1]) and events[-1] is not None and events[-1].kind == LEAD_DROPPED
+    assert events[-1].fields == {"north_m": 50.0, "east_m": 0.0, "reason": "unseen",
+                                 "answers": LEADS.patience_steps}
     assert t.area() is None and t.rejected == [(50.0, 0.0)]
     for _ in range(4):
         t.update(_s(55.0, 5.0), 0.0, 0.0)  # the same place again: ignored
@@ -77,8 +81,9 @@ def test_a_lead_hovered_over_without_a_stop_is_dropped() -> None:
     t = LeadTracker()
     t.update(_s(50.0, 0.0), 0.0, 0.0)
     t.update(_s(50.0, 0.0), 0.0, 0.0)
-    texts = [t.update(_s(50.0, 0.0, view="down"), 48.0, 0.0) for _ in range(LEAD_OVERHEAD_STEPS)]
-    assert texts[-1] is not None and "without a stop" in texts[-1]
+    events = [t.update(_s(50.0, 0.0, view="down"), 48.0, 0.0) for _ in range(LEADS.overhead_steps)]
+    assert events[-1] is not None and events[-1].kind == LEAD_DROPPED
+    assert events[-1].fields["reason"] == "no_stop" and events[-1].fields["answers"] == LEADS.overhead_steps
     assert t.area() is None
 
 
@@ -136,11 +141,11 @@ def test_mask_sightings_lists_each_place_once_surest_first() -> None:
     mask = np.zeros((16, 8))
     mask[8 + 1, 1], mask[8 + 1, 2] = 0.9, 0.8  # one object over two nadir cells, north-west of the vehicle
     mask[8 + 6, 6] = 0.5  # another, south-east
-    mask[8 + 7, 0] = SIGHT_PROB - 0.01  # too unsure
+    mask[8 + 7, 0] = LEADS.sight_prob - 0.01  # too unsure
     seen = mask_sightings(mask, np.zeros(3), 0.0, 30.0)
     assert [s.prob for s in seen] == [0.9, 0.5] and all(s.view == "down" for s in seen)
     assert seen[0].north_m > 0 > seen[0].east_m and seen[1].north_m < 0 < seen[1].east_m
-    assert math.dist((seen[0].north_m, seen[0].east_m), (seen[1].north_m, seen[1].east_m)) >= REJECTED_M
+    assert math.dist((seen[0].north_m, seen[0].east_m), (seen[1].north_m, seen[1].east_m)) >= LEADS.rejected_m
     best = mask_sighting(mask, np.zeros(3), 0.0, 30.0)
     assert best is not None and (best.north_m, best.east_m) == (seen[0].north_m, seen[0].east_m)
     assert mask_sightings(mask, np.zeros(3), 0.0, float("nan")) == ()

@@ -18,8 +18,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from flightapp.common.jpeg import encode_jpeg
-from flightapp.logs.reader import NotMcapError, inspect, read_messages, repair
-from flightapp.logs.writer import FlightLog, LogError, Topics, ned_to_enu, slugify
+from flightapp.logs.reader import NotMcapError, inspect, read_events, read_messages, repair
+from flightapp.logs.schema import EventKind, Topics
+from flightapp.logs.writer import FlightLog, LogError, ned_to_enu, slugify
 
 T0 = 1_700_000_000_000_000_000  # fixed epoch ns so assertions are exact
 
@@ -67,7 +68,7 @@ def test_round_trip_every_kind(tmp_path: Path) -> None:
         log.pose([10.0, 20.0, -5.0], [1.0, 0.0, 0.0, 0.0], t_ns=T0 + 2)
         log.location(47.397, 8.545, 488.0, t_ns=T0 + 3)
         log.json(Topics.OBSERVATION, obs, t_ns=T0 + 4)
-        log.event("armed", level="warning", t_ns=T0 + 5)
+        log.event(EventKind.VEHICLE_STATUS, "armed", level="warning", t_ns=T0 + 5, status_text="armed")
         path = log.path
     assert log.closed
     log.close()  # idempotent
@@ -75,7 +76,8 @@ def test_round_trip_every_kind(tmp_path: Path) -> None:
 
     msgs = list(read_messages(path))
     assert [m.topic for m in msgs] == [
-        "/mission/spec", "/camera/down", "/vehicle/pose", "/tf", "/vehicle/gps", "/observation", "/events"
+        "/mission/spec", "/camera/down", "/vehicle/pose", "/tf", "/vehicle/gps", "/observation", "/events",
+        "/event",
     ]
     by_topic = {m.topic: m for m in msgs}
     assert by_topic["/mission/spec"].data == {"instruction": "land on the red truck"}
@@ -101,17 +103,23 @@ def test_round_trip_every_kind(tmp_path: Path) -> None:
     }
     ev = by_topic["/events"].data
     assert ev.message == "armed" and ev.level == 3  # foxglove.Log.WARNING
+    # the same event for programs: its kind, one spelling of its level, and its fields
+    assert by_topic["/event"].data == {"kind": "vehicle_status", "level": "WARN", "text": "armed",
+                                       "status_text": "armed"}
+    [event] = read_events(path)
+    assert event == (T0 + 5, EventKind.VEHICLE_STATUS, "WARN", "armed", {"status_text": "armed"})
+    assert isinstance(event.kind, EventKind)
 
     info = inspect(path)
     assert info.finalised and info.truncated_note is None
-    assert info.message_count == 7 and info.topics["/tf"] == 1
+    assert info.message_count == 8 and info.topics["/tf"] == 1
     assert (info.start_ns, info.end_ns) == (T0, T0 + 5)
 
     # Standard mcap reader: summary, Foxglove-recognised schemas and encodings.
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
-        assert summary is not None and summary.statistics.message_count == 7
+        assert summary is not None and summary.statistics.message_count == 8
         schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
         encodings = {c.topic: c.message_encoding for c in summary.channels.values()}
     assert schemas["/camera/down"].name == "foxglove.CompressedImage"

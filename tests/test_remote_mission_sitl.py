@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flightapp.logs.reader import inspect, read_messages
+from flightapp.logs.reader import inspect, read_events, read_messages
+from flightapp.logs.schema import EventKind
 
 pytestmark = [pytest.mark.sitl, pytest.mark.flaky(reruns=1)]
 
@@ -92,8 +93,7 @@ def test_server_killed_mid_flight_hover_then_reconnect_and_land(tmp_path: Path, 
     back = next(i for i in range(first_miss, len(msgs)) if msgs[i].topic == "/policy/output" and msgs[i].data["answered"])
     during = [m.data["sent"] for m in msgs[first_miss:back] if m.topic == "/setpoint"]
     assert during and all(np.allclose(list(sp.values()), 0.0) for sp in during)
-    events = " ".join(m.data.message for m in read_messages(log, ["/events"]))
-    assert "policy unavailable" in events
+    assert any(e.kind == EventKind.POLICY_UNAVAILABLE for e in read_events(log))
 
 
 def test_server_gone_for_good_the_app_yields_to_the_operator(tmp_path: Path, free_port) -> None:  # type: ignore[no-untyped-def]

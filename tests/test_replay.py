@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from flightapp.cli import replay as replay_cli
 from flightapp.common.errors import UserError
 from flightapp.logs import replay
 from flightapp.logs.reader import read_messages
@@ -20,7 +21,7 @@ def oracle_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def run_json(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, dict]:
-    rc = replay.main([*argv, "--json"])
+    rc = replay_cli.main([*argv, "--json"])
     return rc, json.loads(capsys.readouterr().out)
 
 
@@ -51,7 +52,7 @@ def test_oracle_agrees_with_its_own_log(oracle_log: Path, capsys: pytest.Capture
 
 
 def test_default_policy_is_the_one_that_flew(oracle_log: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert replay.main([str(oracle_log)]) == 0
+    assert replay_cli.main([str(oracle_log)]) == 0
     text = capsys.readouterr().out
     assert "oracle vs logged oracle" in text and "PASS" in text
 
@@ -99,15 +100,15 @@ def test_bad_input_is_a_user_error(oracle_log: Path, tmp_path: Path) -> None:
     bad = tmp_path / "x.mcap"
     bad.write_text("not a log")
     with pytest.raises(UserError, match="not an MCAP file"):
-        replay.main([str(bad)])
+        replay_cli.main([str(bad)])
     with pytest.raises(UserError, match="not found"):
-        replay.main([str(tmp_path / "missing.mcap")])
+        replay_cli.main([str(tmp_path / "missing.mcap")])
     with pytest.raises(UserError, match="unknown policy"):
-        replay.main([str(oracle_log), "--policy", "nonsense"])
+        replay_cli.main([str(oracle_log), "--policy", "nonsense"])
     with pytest.raises(UserError, match="checkpoint not found"):
-        replay.main([str(oracle_log), "--policy", str(tmp_path / "model.safetensors")])
+        replay_cli.main([str(oracle_log), "--policy", str(tmp_path / "model.safetensors")])
     ckpt = tmp_path / "broken.safetensors"
     ckpt.write_bytes(b"\x00" * 16)
     with pytest.raises(UserError, match="cannot load checkpoint") as err:
-        replay.main([str(oracle_log), "--policy", str(ckpt)])
+        replay_cli.main([str(oracle_log), "--policy", str(ckpt)])
     assert "\n" not in str(err.value)

@@ -7,18 +7,21 @@ import math
 from pathlib import Path
 
 from flightapp.flight.runner import MissionRunner, RunnerConfig
-from flightapp.logs.reader import read_messages
+from flightapp.logs.reader import read_events, read_messages
+from flightapp.logs.schema import EventKind
 from flightapp.logs.writer import FlightLog
 from flightapp.policies.protocol import Observation, PolicyResult
 from flightapp.sitl.camera import SimCameraSource
 from flightapp.sitl.inprocess_vehicle import InProcessVehicle
 from mission.action import Waypoint
-from mission.leads import LEAD_OVERHEAD_STEPS, Sighting
-from mission.search import POINT_SPACING_M, SEARCH_LANE_M
+from mission.leads import LeadsConfig, Sighting
+from mission.search import POINT_SPACING_M, SQUARE_LANE_M
 from mission.spec import MissionSpec, RoughTarget, Timeouts
 from sim.scenario import default_scenario
 from sim.sitl import scenario_vehicle_kwargs
 from sim.vehicle import SimVehicle
+
+LEADS = LeadsConfig()
 
 
 class PriorFollower:
@@ -60,12 +63,14 @@ def test_a_prior_needing_policy_flies_the_search_pattern_and_it_is_logged(tmp_pa
     assert policy.priors and all(p is not None and p.distance_m is not None for p in policy.priors)
     # First point: on the first leg, one lane long along the take-off heading (north here).
     first = policy.priors[0]
-    assert abs(first.eta_rad) < 0.1 and 0.0 < first.distance_m <= min(SEARCH_LANE_M, POINT_SPACING_M) + 3.0
+    assert abs(first.eta_rad) < 0.1 and 0.0 < first.distance_m <= min(SQUARE_LANE_M, POINT_SPACING_M) + 3.0
     observations = [m.data for m in read_messages(log.path, ["/observation"])]
     visited = [o["search_points_visited"] for o in observations]
     assert visited[-1] >= 1 and visited == sorted(visited)  # it reached the first corner and moved on
-    events = " ".join(m.data.message for m in read_messages(log.path, ["/events"]))
-    assert "expanding square" in events and "search point 1 reached" in events
+    events = list(read_events(log.path))
+    started = [e.fields for e in events if e.kind == EventKind.SEARCH_STARTED]
+    assert started == [{"pattern": "expanding_square", "bearing_deg": None}]
+    assert next(e.fields["visited"] for e in events if e.kind == EventKind.SEARCH_POINT_REACHED) == 1
 
 
 def test_no_search_pattern_for_a_policy_that_searches_itself_or_with_an_area() -> None:
@@ -114,13 +119,15 @@ def test_a_search_breaks_off_for_what_the_policy_sees_and_drops_it_if_the_policy
     # While it follows the lead the prior points at the spot (the pattern waits), and the vehicle gets there.
     assert all(o["search_point"] == led[0]["search_point"] for o in led)
     assert min(math.dist(o["position_ned"][:2], spot) for o in led) < 10.0
-    # Hovered over for LEAD_OVERHEAD_STEPS answers without a stop, it is dropped for good although the
+    # Hovered over for overhead_steps answers without a stop, it is dropped for good although the
     # policy still "sees" it, and the pattern resumes.
     assert observations[-1].get("lead") is None and observations[-1]["search_points_visited"] > led[0][
         "search_points_visited"]
-    events = [m.data.message for m in read_messages(log.path, ["/events"])]
-    assert sum("following a sighting of the target at (20, -60) m" in e for e in events) == 1
-    assert any(f"{LEAD_OVERHEAD_STEPS} answers over it without a stop" in e for e in events)
+    events = list(read_events(log.path))
+    [lead] = [e.fields for e in events if e.kind == EventKind.LEAD_STARTED]
+    assert math.dist((lead["north_m"], lead["east_m"]), spot) < 1.0 and lead["view"] == "front"
+    [dropped] = [e.fields for e in events if e.kind == EventKind.LEAD_DROPPED]
+    assert dropped["reason"] == "no_stop" and dropped["answers"] == LEADS.overhead_steps
 
 
 def test_an_operator_area_is_never_replaced_by_a_sighting(tmp_path: Path) -> None:

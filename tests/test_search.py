@@ -9,7 +9,7 @@ import pytest
 from mission.search import (
     POINT_REACHED_M,
     POINT_SPACING_M,
-    SEARCH_LANE_M,
+    SQUARE_LANE_M,
     SearchPlan,
     densify,
     expanding_square,
@@ -57,7 +57,7 @@ def test_plan_advances_only_when_a_point_is_reached() -> None:
     while plan.visited < 20:  # walk the pattern: it turns right at one lane, then at two lanes east
         t = plan.prior_target(n, e)
         n, e = t.north_m, t.east_m
-        corners += abs(n - SEARCH_LANE_M) < 1e-6 and abs(e - SEARCH_LANE_M) < 1e-6
+        corners += abs(n - SQUARE_LANE_M) < 1e-6 and abs(e - SQUARE_LANE_M) < 1e-6
     assert corners == 1
 
 
@@ -65,7 +65,7 @@ def test_plan_restarts_around_the_vehicle_when_exhausted() -> None:
     plan = SearchPlan([(10.0, 0.0)])
     target = plan.prior_target(10.0, 0.0)
     assert plan.visited == 1
-    assert target.east_m == pytest.approx(0.0) and 10.0 < target.north_m <= 10.0 + SEARCH_LANE_M
+    assert target.east_m == pytest.approx(0.0) and 10.0 < target.north_m <= 10.0 + SQUARE_LANE_M
 
 
 def test_bearing_gives_a_sector_sweep() -> None:

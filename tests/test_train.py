@@ -123,7 +123,7 @@ def test_absent_target_negatives_name_nothing_in_the_world_and_carry_no_target(d
 
 
 def test_pair_cells_mark_every_object_in_view_and_agree_with_the_target_mask(dataset: Path) -> None:
-    from flightapp.freqnav.referents import pair_cells_grid, pair_mask, visible_pairs
+    from flightapp.training.referents import pair_cells_grid, pair_mask, visible_pairs
     from sim.scenario import parse_target
     from sim.world import WorldObject
 
@@ -148,7 +148,7 @@ def test_pair_cells_mark_every_object_in_view_and_agree_with_the_target_mask(dat
 
 
 def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path) -> None:
-    from flightapp.freqnav.referents import pair_mask, visible_pairs
+    from flightapp.training.referents import pair_mask, visible_pairs
     from sim.scenario import parse_target
 
     data = ShardDataset([dataset], referents=0.9)
@@ -171,7 +171,7 @@ def test_referents_name_another_object_in_view_and_label_its_cells(dataset: Path
 
 def test_referent_contrast_names_a_same_colour_object_of_another_category_when_one_is_in_view(
         dataset: Path) -> None:
-    from flightapp.freqnav.referents import visible_pairs
+    from flightapp.training.referents import visible_pairs
     from sim.scenario import parse_target
 
     def same_colour_share(contrast: float) -> tuple[float, int]:
@@ -259,8 +259,9 @@ def test_probe_shows_the_passes_on_the_same_samples_and_the_cli_prints_them(data
     import contextlib
     import io
 
+    from flightapp.cli.probe import main
     from flightapp.policies.registry import SHIPPED_CHECKPOINTS
-    from flightapp.training.grounding_probe import main, probe
+    from flightapp.training.grounding_probe import probe
 
     passes = probe(SHIPPED_CHECKPOINTS["freqnav"], [dataset], samples=12)
     (true, n), (swapped, n_swapped) = passes["true"], passes["absent target"]
@@ -327,7 +328,7 @@ def test_fine_tuning_adds_film_and_the_mask_head_at_their_own_learning_rate(data
 
 
 def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Path) -> None:
-    from flightapp.freqnav.referents import CATEGORY_CLASSES, category_cells, pair_cells_grid, pair_mask
+    from flightapp.training.referents import CATEGORY_CLASSES, category_cells, pair_cells_grid, pair_mask
     from sim.world import COLOUR_NAMES, WorldObject
 
     objs = (WorldObject("truck", "red", 0, 0, 0, 1, 1, 1, True), WorldObject("truck", "blue", 0, 0, 0, 1, 1, 1),
@@ -349,8 +350,8 @@ def test_category_cells_name_each_cells_category_whatever_its_colour(dataset: Pa
 
 
 def test_the_category_head_is_added_to_an_init_and_its_loss_falls(dataset: Path, tmp_path: Path) -> None:
+    from flightapp.cli.train import main
     from flightapp.common.errors import UserError
-    from flightapp.training.train import main
 
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
@@ -385,8 +386,8 @@ def test_joint_stage_one_trains_the_action_head_with_perception(dataset: Path, t
 
 
 def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path, tmp_path: Path) -> None:
+    from flightapp.cli.train import main
     from flightapp.common.errors import UserError
-    from flightapp.training.train import main
 
     base = tmp_path / "base"
     train(TrainArgs(dataset, base, stage1_steps=1, stage2_steps=0, batch_size=4, threads=1))
@@ -412,8 +413,9 @@ def test_route_info_joins_stage_one_and_refuses_the_unrouted_model(dataset: Path
 
 def test_near_weight_draws_the_samples_near_the_target_more_often_in_stage_one(dataset: Path,
                                                                               tmp_path: Path) -> None:
+    from flightapp.cli.train import main
     from flightapp.common.errors import UserError
-    from flightapp.training.train import _batch_indices, main
+    from flightapp.training.train import _batch_indices
 
     n, bs = 1000, 50
     weights = np.where(np.arange(n) < 100, 3.0, 1.0)  # the first 100 "near": 300 of 1,200 weight units
@@ -432,9 +434,9 @@ def test_near_weight_draws_the_samples_near_the_target_more_often_in_stage_one(d
 
 def test_colour_synonyms_rename_colours_to_look_alikes_and_the_lexicon_is_added_to_an_init(
         dataset: Path, tmp_path: Path) -> None:
+    from flightapp.cli.train import main
     from flightapp.common.errors import UserError
     from flightapp.lexicon.colours import colour_word
-    from flightapp.training.train import main
 
     sets = ShardDataset(dataset), ShardDataset(dataset, colour_synonyms=1.0)
     idx = np.arange(len(sets[0]))

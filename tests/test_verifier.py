@@ -11,8 +11,8 @@ import torch
 
 from flightapp.lexicon.colours import LEXICON_RGB
 from flightapp.lexicon.sizes import SIZES_M
+from flightapp.policies.landing.config import LandingCheckConfig
 from flightapp.policies.landing.verifier import (
-    DEFAULT_THRESHOLD,
     GROUND_M_PER_PX,
     NONE,
     VIEW_PX,
@@ -34,6 +34,8 @@ from flightapp.policies.landing.verifier import (
 from flightapp.training.verifier_train import fit_attribute_head, render_views, score, train_verifier
 from sim.camera import FOCAL_PX, IMAGE_SIZE
 from sim.world import ALL_COLOURS
+
+THRESHOLD = LandingCheckConfig().verifier_threshold  # the learned landing check's bar
 
 
 def _white_extent(view: np.ndarray) -> int:
@@ -105,18 +107,18 @@ def test_an_unlearnt_colour_is_read_against_the_lexicon_and_the_taught_colours()
     # as the world renders orange (245, 125, 25): nearer CSS orange (255, 165, 0) than any taught colour
     assert colour_probability(np.array([245.0, 125.0, 25.0]), orange, taught) > 0.5
     # a yellow object is refused at the landing bar (CSS orange lies 49 RGB units from the world's yellow)
-    assert colour_probability(np.array(ALL_COLOURS["yellow"], float), orange, taught) < DEFAULT_THRESHOLD
+    assert colour_probability(np.array(ALL_COLOURS["yellow"], float), orange, taught) < THRESHOLD
     assert colour_probability(np.array(ALL_COLOURS["red"], float), orange, taught) < 0.01
 
 
 def test_an_unlearnt_kind_is_read_against_the_size_lexicon_and_the_taught_kinds() -> None:
     boat = SIZES_M["boat"]  # 6.0 x 2.3 m
     taught = np.array([SIZES_M[w] for w in ("truck", "car", "van", "bus", "tent", "container")])
-    assert size_probability(np.log(boat), boat, taught) > DEFAULT_THRESHOLD
-    assert size_probability(np.log([6.0, 2.3, 9.0]), boat, taught) > DEFAULT_THRESHOLD  # height: not judged
+    assert size_probability(np.log(boat), boat, taught) > THRESHOLD
+    assert size_probability(np.log([6.0, 2.3, 9.0]), boat, taught) > THRESHOLD  # height: not judged
     # what a taught kind's footprint reads as is that kind, not a boat
     for kind in ("car", "van", "truck", "bus"):
-        assert size_probability(np.log(SIZES_M[kind]), boat, taught) < DEFAULT_THRESHOLD
+        assert size_probability(np.log(SIZES_M[kind]), boat, taught) < THRESHOLD
     assert size_probability(np.log([1.8, 0.6, 1.1]), SIZES_M["bicycle"], taught) > 0.99
 
 
@@ -138,9 +140,9 @@ def test_several_views_are_judged_by_their_reads_averaged() -> None:
     # alone is nearer white or grey than CSS silver, their average is silver itself
     views = [_reading(cfg, "truck", "other", tuple(silver + d), SIZES_M["truck"]) for d in (45.0, -45.0)]
     alone = [judge(cfg, r, "silver", "truck").colour for r in views]
-    assert all(p is not None and p < DEFAULT_THRESHOLD for p in alone)
+    assert all(p is not None and p < THRESHOLD for p in alone)
     both = judge(cfg, mean_reading(views), "silver", "truck")
-    assert both.colour is not None and both.colour > 0.5 and both.matches(DEFAULT_THRESHOLD)
+    assert both.colour is not None and both.colour > 0.5 and both.matches(THRESHOLD)
     # learnt words: the averaged read's probabilities are the views' averaged probabilities, as before
     learnt = [_reading(cfg, c, "red", (200, 30, 35), SIZES_M["truck"]) for c in ("truck", "car")]
     mean = judge(cfg, mean_reading(learnt), "red", "truck")
@@ -161,18 +163,18 @@ def test_views_of_bare_ground_do_not_colour_the_objects_read() -> None:
     assert mean.attributes == pytest.approx(boat.attributes)
     verdict = judge(cfg, mean, "silver", "boat")
     assert verdict.colour is not None and verdict.colour > 0.5
-    assert verdict.category is not None and verdict.category > DEFAULT_THRESHOLD
+    assert verdict.category is not None and verdict.category > THRESHOLD
     # the one view that shows the boat speaks for the place, though most views show bare ground (a small
     # object is under only a few of the views within a stop's radius)
-    assert verdict.something > 0.5 and verdict.matches(DEFAULT_THRESHOLD)
+    assert verdict.something > 0.5 and verdict.matches(THRESHOLD)
     # with no view showing an object the attributes are all the views' (nothing else to read)
     assert mean_reading([snow, snow]).attributes == pytest.approx(snow.attributes)
-    assert not judge(cfg, mean_reading([snow, snow]), "silver", "boat").matches(DEFAULT_THRESHOLD)
+    assert not judge(cfg, mean_reading([snow, snow]), "silver", "boat").matches(THRESHOLD)
     # learnt words (the head did not run): every view is averaged, so most must show the named object
     truck = replace(_reading(cfg, "truck", "red", ALL_COLOURS["red"], SIZES_M["truck"]), attributes=None)
     ground = replace(snow, attributes=None)
-    assert judge(cfg, mean_reading([truck, truck, ground]), "red", "truck").matches(DEFAULT_THRESHOLD)
-    assert not judge(cfg, mean_reading([truck, ground, ground]), "red", "truck").matches(DEFAULT_THRESHOLD)
+    assert judge(cfg, mean_reading([truck, truck, ground]), "red", "truck").matches(THRESHOLD)
+    assert not judge(cfg, mean_reading([truck, ground, ground]), "red", "truck").matches(THRESHOLD)
 
 
 def test_with_an_attribute_head_lexicon_words_are_judged_and_others_still_not() -> None:

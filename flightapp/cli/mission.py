@@ -21,8 +21,13 @@ import numpy as np
 
 from flightapp.cli.arguments import ArgumentParser, int_in
 from flightapp.common.errors import UserError
-from flightapp.flight.runner import MissionResult, MissionRunner, OperatorInbox, RunnerConfig
+from flightapp.flight.runner import FlightConfig, MissionResult, MissionRunner, OperatorInbox, RunnerConfig
+from flightapp.policies.assisted.config import AssistedConfig
+from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.landing.checks import LANDING_CHECKS, make_landing_check
+from flightapp.policies.landing.config import LandingCheckConfig
+from flightapp.policies.overrides import COMPONENTS, check_components, configured
+from mission.leads import LeadsConfig
 from mission.spec import MissionSpec, MissionSpecError, validate_instruction
 
 SUCCESS_RADIUS_M = 20.0
@@ -35,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("instruction", help='what to land on, e.g. "land on the red truck"')
     p.add_argument("--connect", metavar="URL", help="fly an external vehicle, e.g. udpin://0.0.0.0:14540")
     p.add_argument("--scenario", metavar="FILE", help="SITL world (JSON/TOML); default: the red-truck scenario")
-    p.add_argument("--mission", metavar="FILE", help="mission spec TOML (envelope, timeouts, thresholds)")
+    p.add_argument("--mission", metavar="FILE",
+                   help="mission spec TOML (envelope, timeouts, thresholds, [config.<component>] tuning)")
     p.add_argument("--policy", default="freqnav-assisted",
                    help="freqnav-assisted (default: FreqNav, with the baseline's search when no area is given), "
                         "freqnav, freqnav-unrouted, baseline, oracle (tests only), random, fixed, "
@@ -79,6 +85,7 @@ class Target:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     spec = _spec(args)
+    _check_config(spec)
     scenario = _scenario(args.scenario) if (args.connect is None or args.scenario) else None
     if args.connect is not None and not args.connect.startswith(URL_SCHEMES):
         raise UserError(f"unsupported vehicle URL {args.connect!r} (use e.g. udpin://0.0.0.0:14540)")
@@ -89,7 +96,7 @@ def main(argv: list[str]) -> int:
     if args.policy.startswith(REMOTE_SCHEMES):
         policy = _remote_policy(args, spec)
     else:
-        policy = make_sim_policy(args.policy, scenario, args.checkpoint)
+        policy = make_sim_policy(args.policy, scenario, args.checkpoint, spec.config)
     log = _open_log(args.log_dir, spec.instruction)
     try:
         result, target, log_path = asyncio.run(_fly(args, spec, scenario, policy, log))
@@ -146,6 +153,17 @@ def _spec(args: argparse.Namespace) -> MissionSpec:
         return spec
     except MissionSpecError as e:
         raise UserError(str(e)) from None
+
+
+def _check_config(spec: MissionSpec) -> None:
+    """Check every [config.<component>] table before anything is built, also those of components the
+    chosen policy does not have: a mistake is a one-line UserError, never a silently ignored line."""
+    check_components(spec.config)
+    defaults = {"baseline": BaselineConfig(), "assisted": AssistedConfig(), "landing": LandingCheckConfig(),
+                "leads": LeadsConfig(), "flight": FlightConfig()}
+    assert set(defaults) == set(COMPONENTS)
+    for name, default in defaults.items():
+        configured(default, spec.config, name)
 
 
 def _scenario(path: str | None):  # type: ignore[no-untyped-def]
@@ -241,10 +259,11 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                     raise UserError("no camera: give --front-camera/--down-camera, or --scenario for a flightapp sim")
             # Our own SITL runs --speed times real time: the mission keeps time by the vehicle's seconds.
             vehicle = MavsdkVehicle(url, ScaledWallClock(args.speed) if sitl is not None else None)
-        runner = MissionRunner(vehicle, camera, policy, spec, log, operator,
-                               RunnerConfig(connect_timeout_s=args.connect_timeout,
-                                            take_control_airborne=args.take_control),
-                               landing_check=make_landing_check(args.landing_check))
+        config = RunnerConfig(connect_timeout_s=args.connect_timeout, take_control_airborne=args.take_control,
+                              flight=configured(FlightConfig(), spec.config, "flight"),
+                              leads=configured(LeadsConfig(), spec.config, "leads"))
+        runner = MissionRunner(vehicle, camera, policy, spec, log, operator, config,
+                               landing_check=make_landing_check(args.landing_check, spec.config))
         server = None
         try:
             if args.monitor_port is not None:

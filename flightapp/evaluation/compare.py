@@ -12,7 +12,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-from flightapp.cli.arguments import ArgumentParser
 from flightapp.common.errors import UserError
 from mission.metrics import PairedComparison, episode_success, paired_comparison, wilson_interval
 
@@ -93,30 +92,24 @@ def _side(paths: list[str], policy: str | None, label: str) -> tuple[str, str, s
     return split, prior, check, policy, flags
 
 
-def main(argv: list[str]) -> int:
-    p = ArgumentParser(prog="flightapp compare", description=__doc__)
-    p.add_argument("--a", nargs="+", required=True, metavar="JSON", help="eval reports of the first side")
-    p.add_argument("--b", nargs="+", required=True, metavar="JSON", help="eval reports of the second side")
-    p.add_argument("--policy-a", help="which policy of the --a files (needed when they hold several)")
-    p.add_argument("--policy-b", help="which policy of the --b files")
-    p.add_argument("--name-a", default="A", help="label for the first side (default A)")
-    p.add_argument("--name-b", default="B", help="label for the second side (default B)")
-    args = p.parse_args(argv)
-    split_a, prior_a, check_a, pol_a, a = _side(args.a, args.policy_a, "a")
-    split_b, prior_b, check_b, pol_b, b = _side(args.b, args.policy_b, "b")
+def run(paths_a: list[str], paths_b: list[str], policy_a: str | None = None, policy_b: str | None = None,
+        name_a: str = "A", name_b: str = "B") -> int:
+    """Print the comparison of two sides' eval reports on the episodes both flew."""
+    split_a, prior_a, check_a, pol_a, a = _side(paths_a, policy_a, "a")
+    split_b, prior_b, check_b, pol_b, b = _side(paths_b, policy_b, "b")
     # Another split or prior is another set of flights; another landing check is the same flights
     # judged by another veto, which is what comparing two checks is for.
     if (split_a, prior_a) != (split_b, prior_b):
         raise UserError(f"the sides were evaluated differently: {split_a} (prior {prior_a}) against "
                         f"{split_b} (prior {prior_b})")
-    checks = check_a if check_a == check_b else f"{check_a} ({args.name_a}) / {check_b} ({args.name_b})"
+    checks = check_a if check_a == check_b else f"{check_a} ({name_a}) / {check_b} ({name_b})"
     idx = sorted(a.keys() & b.keys())
     if not idx:
         raise UserError("the two sides share no episode index")
     c = paired_comparison([a[i] for i in idx], [b[i] for i in idx])
     print(f"split {split_a}, prior {prior_a}, landing check {checks}, {len(idx)} shared episodes "
           f"({idx[0]}..{idx[-1]})")
-    print(f"{args.name_a} ({pol_a}): {sr_interval([a[i] for i in idx])}")
-    print(f"{args.name_b} ({pol_b}): {sr_interval([b[i] for i in idx])}")
-    print(format_pair(args.name_a, args.name_b, len(idx), c))
+    print(f"{name_a} ({pol_a}): {sr_interval([a[i] for i in idx])}")
+    print(f"{name_b} ({pol_b}): {sr_interval([b[i] for i in idx])}")
+    print(format_pair(name_a, name_b, len(idx), c))
     return 0

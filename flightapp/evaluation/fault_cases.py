@@ -95,7 +95,8 @@ def judge(case: FaultCase, log_path: Path, phase: str, reason: str, fault_ns: in
     """Classify what happened from the MCAP and the vehicle's fate, and check the invariants.
 
     ``fault_ns`` is the fault's time on the log's clock (sim time in lockstep, epoch time otherwise)."""
-    from flightapp.logs.reader import read_messages
+    from flightapp.logs.reader import LoggedEvent, read_messages
+    from flightapp.logs.schema import EventKind, Topics
 
     outputs, transitions, setpoints, states, faults, events = [], [], [], [], [], []
     for m in read_messages(log_path):
@@ -110,8 +111,8 @@ def judge(case: FaultCase, log_path: Path, phase: str, reason: str, fault_ns: in
             states.append(m.data)
         elif m.topic == "/fault":
             faults.append((t, m.data))
-        elif m.topic == "/events":
-            events.append((t, str(getattr(m.data, "message", ""))))
+        elif m.topic == Topics.EVENT:
+            events.append(LoggedEvent.from_message(t, m.data))
     notes: list[str] = []
     if fault_ns is None and faults:
         fault_ns = faults[0][0]
@@ -140,11 +141,14 @@ def judge(case: FaultCase, log_path: Path, phase: str, reason: str, fault_ns: in
     before = sorted({int(o["step"]) for t, o in outputs if fault_ns is None or t < fault_ns})
     lost = (before[-1] - before[0] + 1 - len(before)) if before else 0
     # Lockstep cases log the injection themselves; over MAVLink the vehicle's STATUSTEXT tells the app
-    # (for a lost link only its end gets through, once the link is back).
+    # (for a lost link only its end gets through, once the link is back). A STATUSTEXT is the autopilot's
+    # own words: the simulator's say "Fault start: <kind> ..." (sim/faults.py).
     kind = case.sim_fault["kind"] if case.sim_fault is not None else None
-    fault_logged = bool(faults) or fault_seen_by_vehicle or any(
-        kind is not None and any(f"{w} {kind}" in text for w in ("Fault start:", "Fault end:", "Fault:"))
-        for _, text in events)
+    announced = [str(e.fields.get("status_text", "")) for e in events if e.kind == EventKind.VEHICLE_STATUS]
+    said = kind is not None and any(f"{w} {kind}" in text for w in ("Fault start:", "Fault end:", "Fault:")
+                                    for text in announced)
+    fault_logged = (bool(faults) or fault_seen_by_vehicle or said
+                    or any(e.kind == EventKind.FAULT_START for e in events))
     if not fault_logged:
         notes.append("the fault is not in the log")
     lim = spec.envelope

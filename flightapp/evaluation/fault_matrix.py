@@ -18,7 +18,6 @@ restarted) fly the SITL through MAVSDK in real time.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import errno
 import json
@@ -30,8 +29,6 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from flightapp.cli.arguments import ArgumentParser, output_file
-from flightapp.common.errors import UserError
 from flightapp.evaluation.fault_cases import (
     AFTER_S,
     CASES,
@@ -110,6 +107,7 @@ def run_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
 
         return run_mavlink_case(case, out_dir, seed)
     from flightapp.flight.runner import MissionRunner, RunnerConfig
+    from flightapp.logs.schema import EventKind
     from flightapp.logs.writer import FlightLog
     from flightapp.policies.registry import make_policy
     from flightapp.sitl.episodes import lockstep_world
@@ -133,7 +131,8 @@ def run_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
         fault_time.append(sim.time_s)
         log.json("/fault", {"case": case.name, "description": case.description, "time_s": sim.time_s,
                             "sim_fault": case.sim_fault, "app_fault": case.app_fault})
-        log.event(f"fault injected: {case.name}: {case.description}", "WARN")
+        log.event(EventKind.FAULT_START, f"fault injected: {case.name}: {case.description}", "WARN",
+                  case=case.name, description=case.description)
         log.flush()
         if case.sim_fault is not None:
             sim.inject_fault(case.sim_fault)
@@ -254,26 +253,17 @@ def format_table(outcomes: list[FaultOutcome]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str]) -> int:
-    p = ArgumentParser(prog="flightapp faults", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--json", metavar="FILE", type=output_file, help="also write the outcomes as JSON")
-    p.add_argument("--only", nargs="+", metavar="FAULT", help="run only these cases")
-    p.add_argument("--no-mavlink", action="store_true", help="skip the real-time MAVLink cases")
-    p.add_argument("--log-dir", help="keep each case's MCAP here (default: a temporary directory)")
-    a = p.parse_args(argv)
-    names = {c.name for c in CASES}
-    if a.only:
-        unknown = [n for n in a.only if n not in names]
-        if unknown:
-            raise UserError(f"unknown fault {unknown[0]!r} (choose from {', '.join(sorted(names))})")
-    cases = [c for c in CASES if (not a.only or c.name in a.only) and not (a.no_mavlink and c.mavlink)]
+def run(only: list[str] | None = None, no_mavlink: bool = False, log_dir: str | None = None,
+        json_path: str | None = None) -> int:
+    """Fly the cases (those named in ``only``; without the MAVLink ones if ``no_mavlink``), print the
+    table and, given ``json_path``, write the outcomes there; 0 when every case passed, else 1."""
+    cases = [c for c in CASES if (not only or c.name in only) and not (no_mavlink and c.mavlink)]
     with tempfile.TemporaryDirectory() as tmp:
-        out_dir = Path(a.log_dir) if a.log_dir else Path(tmp)
+        out_dir = Path(log_dir) if log_dir else Path(tmp)
         out_dir.mkdir(parents=True, exist_ok=True)
         print(f"fault matrix: {len(cases)} cases")
         outcomes = run_matrix(cases, out_dir)
     print(format_table(outcomes))
-    if a.json:
-        Path(a.json).write_text(json.dumps([asdict(o) for o in outcomes], indent=1, default=float))
+    if json_path:
+        Path(json_path).write_text(json.dumps([asdict(o) for o in outcomes], indent=1, default=float))
     return 0 if all(o.passed for o in outcomes) else 1

@@ -12,7 +12,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -21,11 +21,12 @@ import pymap3d
 from flightapp.flight.camera_health import CameraHealth
 from flightapp.flight.cameras.protocol import CameraSource
 from flightapp.flight.vehicles.protocol import Telemetry, Vehicle, VehicleError
+from flightapp.policies.overrides import config_dicts
 from flightapp.policies.protocol import Observation, Policy, PolicyResult, PolicyUnavailable
 from mission import envelope
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
 from mission.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
-from mission.leads import LEAD_CONFIRM, LeadTracker
+from mission.leads import LeadsConfig, LeadTracker
 from mission.search import SearchPlan, parse_compass
 from mission.spec import MissionSpec, RoughTarget, direction_prior, wrap_pi
 from mission.state_machine import (
@@ -41,17 +42,6 @@ from mission.state_machine import (
 
 if TYPE_CHECKING:
     from flightapp.policies.landing.checks import LandingCheck
-
-# FreqNav refused over the wrong object lingers there (docs/experiments.md, session 34); after this many
-# refused stops the prior's area moves to where the landing check has confirmed the target (a
-# HANDOVER_RADIUS_M area, as freqnav-assisted hands over to the baseline's confirmed object) or, while it
-# has confirmed nothing, to where FreqNav's target mask sees the named object away from the refused spots
-# (a lead, mission/leads.py; docs/experiments.md, session 38).
-REFUSALS_BEFORE_HANDOVER = 3
-# Hovering over the refused object, FreqNav looks at it: another place enters its view now and then, rarely
-# twice in a row (unseen-map episode 49: three sightings 8-15 m from the target in 40 answers), so one is
-# enough to follow there (a search asks for mission/leads.py LEAD_CONFIRM).
-STUCK_LEAD_CONFIRM = 1
 
 # Modes the autopilot may show as a consequence of each app command (PX4 goes TAKEOFF -> HOLD by
 # itself, LAND -> disarmed/READY, RTL -> LAND ...). Any other change while airborne is the pilot.
@@ -88,6 +78,25 @@ class OperatorInbox:
         return bool(self._pending)
 
 
+@dataclass(frozen=True)
+class FlightConfig:
+    """The runner's own tuning: what it does once a redirecting landing check (LandingCheck.redirects)
+    has refused the policy's stops. Mission TOML ``[config.flight]``."""
+
+    #: Refused stops after which the prior's area moves to where the landing check has confirmed the
+    #: target or, while it has confirmed nothing, to where the policy's target mask sees the named object
+    #: away from the refused spots (a lead, mission/leads.py): refused over the wrong object, FreqNav
+    #: lingers there.
+    refusals_before_handover: int = 3
+    #: Radius (m) of the prior's area around the check's confirmed spot (the size of freqnav-assisted's
+    #: handover area around the baseline's confirmed object).
+    handover_radius_m: float = 10.0
+    #: Agreeing sightings that start a lead after refused stops: hovering over the refused object, FreqNav
+    #: looks at it, and another place enters its view now and then but rarely twice in a row, so one is
+    #: enough (a search asks for LeadsConfig.confirm_sightings).
+    stuck_lead_confirm: int = 1
+
+
 @dataclass
 class RunnerConfig:
     action: ActionSpec = DEFAULT_ACTION_SPEC
@@ -98,6 +107,8 @@ class RunnerConfig:
     # TravelUAV scores where the agent was when its episode ended, not where it was flown afterwards.
     fly_abort: bool = True
     take_control_airborne: bool = False  # see StateMachineConfig: off unless the operator asks
+    flight: FlightConfig = FlightConfig()
+    leads: LeadsConfig = field(default_factory=LeadsConfig)  # the lead tracker's (mission/leads.py)
 
 
 @dataclass
@@ -195,7 +206,7 @@ class MissionRunner:
         self._last_result: PolicyResult | None = None
         self._search: SearchPlan | None = None
         # used while a search pattern stands in for the prior, and after refused stops with no confirmed spot
-        self._leads = LeadTracker()
+        self._leads = LeadTracker(self.config.leads)
         self.landing_check = landing_check  # vetoes stops on unconfirmed objects (flightapp/policies/landing/checks.py)
         self._refusals = 0
         self._handover: tuple[float, float] | None = None  # the check's confirmed spot, after refused stops
@@ -208,8 +219,11 @@ class MissionRunner:
             self.log.clock_ns = self._t_ns  # everything logged from here on shares the runner's clock
         self.policy.reset(self.spec.instruction)
         if self.landing_check is not None and (note := self.landing_check.reset(self.spec.instruction)):
-            self._event(note, "WARN")
+            self._event("check_inactive", note, "WARN", check=self.landing_check.name)
         self._log_json("/mission/spec", self.spec.to_dict())
+        self._log_json("/config", {
+            "runner": asdict(self.config), "policy": config_dicts(self.policy),
+            "landing_check": None if self.landing_check is None else config_dicts(self.landing_check)})
         start = self.clock.now()
         self._last_answer_s = start
         decision: Decision | None = None
@@ -222,8 +236,10 @@ class MissionRunner:
                 obs = self._observe(tel)
                 fault = self._camera_health.check(obs.front, obs.down, obs.position_ned, obs.yaw_rad)
                 if fault != self._camera_fault:
-                    self._event(f"camera fault: {fault}" if fault else "camera fault cleared",
-                                "WARN" if fault else "INFO")
+                    if fault:
+                        self._event("camera_fault", f"camera fault: {fault}", "WARN", fault=fault)
+                    else:
+                        self._event("camera_fault_cleared", "camera fault cleared")
                     self._camera_fault = fault
                 # Images that cannot be trusted are not shown to the policy: hover, as on a missed
                 # deadline, and yield to the operator if it lasts past policy_yield_s.
@@ -244,7 +260,9 @@ class MissionRunner:
                 break
             await self._execute(decision, obs, period)
             if self.clock.now() - start > self.spec.timeouts.max_duration_s + self.config.settle_timeout_s:
-                self._event("mission wall-time cap reached; leaving the vehicle in its current mode", "WARN")
+                self._event("wall_time_cap",
+                            "mission wall-time cap reached; leaving the vehicle in its current mode", "WARN",
+                            elapsed_s=self.clock.now() - start)
                 break
         tel = self.vehicle.telemetry()
         self._track(tel)
@@ -302,10 +320,8 @@ class MissionRunner:
         the landing check has refused stops, an area where it confirmed the target elsewhere or, failing
         that, where the policy sees the named object away from the refused spots (a lead)."""
         if self._handover is not None:
-            from flightapp.policies.assisted.policy import HANDOVER_RADIUS_M
-
             north_m, east_m = self._handover
-            return RoughTarget(north_m=north_m, east_m=east_m, radius_m=HANDOVER_RADIUS_M)
+            return RoughTarget(north_m=north_m, east_m=east_m, radius_m=self.config.flight.handover_radius_m)
         if self._redirecting and (lead := self._leads.area()) is not None:
             return lead
         rough = self.spec.rough_target
@@ -318,15 +334,18 @@ class MissionRunner:
                 else parse_compass(self.spec.instruction)
             self._search = SearchPlan.start(north, east, yaw, bearing)
             kind = "a sector sweep along the given bearing" if bearing is not None else "an expanding square"
-            self._event(f"no rough target given: the policy's prior follows {kind}")
+            self._event("search_started", f"no rough target given: the policy's prior follows {kind}",
+                        pattern="expanding_square" if bearing is None else "sector_sweep",
+                        bearing_deg=None if bearing is None else math.degrees(bearing))
         lead = self._leads.area()
         if lead is not None:
             return lead  # the pattern waits where it was while a sighting is followed
         before = self._search.visited
         target = self._search.prior_target(north, east)
         if self._search.visited != before:
-            self._event(f"search point {self._search.visited} reached; next ({target.north_m:.0f}, "
-                        f"{target.east_m:.0f}) m")
+            self._event("search_point_reached", f"search point {self._search.visited} reached; next "
+                        f"({target.north_m:.0f}, {target.east_m:.0f}) m", visited=self._search.visited,
+                        next_north_m=target.north_m, next_east_m=target.east_m)
         return target
 
     @property
@@ -334,7 +353,7 @@ class MissionRunner:
         """The landing check has refused enough stops for the policy's prior to be moved (flightapp/
         landing_check.py LandingCheck.redirects)."""
         return (self.landing_check is not None and self.landing_check.redirects
-                and self._refusals >= REFUSALS_BEFORE_HANDOVER)
+                and self._refusals >= self.config.flight.refusals_before_handover)
 
     def _follow_sightings(self, obs: Observation, result: PolicyResult | None) -> None:
         """During a search, a target the policy keeps seeing outside the pattern's area becomes the
@@ -346,10 +365,10 @@ class MissionRunner:
         seen = () if result is None else result.places_seen()
         if not stuck:
             seen = seen[:1]  # a search follows the surest place only, as it was measured (README, "Leads")
-        text = self._leads.update(seen, float(obs.position_ned[0]), float(obs.position_ned[1]),
-                                  confirm=STUCK_LEAD_CONFIRM if stuck else LEAD_CONFIRM)
-        if text is not None:
-            self._event(text)
+        event = self._leads.update(seen, float(obs.position_ned[0]), float(obs.position_ned[1]),
+                                   confirm=self.config.flight.stuck_lead_confirm if stuck else None)
+        if event is not None:
+            self._event(event.kind, event.text, **event.fields)
 
     def _checked_stop(self, obs: Observation, result: PolicyResult | None) -> PolicyResult | None:
         """A stop lands only where the landing check has confirmed the named object; otherwise the
@@ -361,8 +380,11 @@ class MissionRunner:
         north, east = float(obs.position_ned[0]), float(obs.position_ned[1])
         if self.landing_check.confirms(north, east):
             return result
-        self._event(f"stop p={result.stop_prob:.2f} refused: the {self.landing_check.name} landing check has "
-                    f"not confirmed the target below ({self.landing_check.explain(north, east)})")
+        detail = self.landing_check.explain(north, east)
+        self._event("stop_refused", f"stop p={result.stop_prob:.2f} refused: the {self.landing_check.name} "
+                    f"landing check has not confirmed the target below ({detail})",
+                    check=self.landing_check.name, stop_prob=result.stop_prob, north_m=north, east_m=east,
+                    refusals=self._refusals + 1, detail=detail)
         self._refusals += 1
         if self.landing_check.redirects:
             self._leads.refuse(north, east)
@@ -372,16 +394,17 @@ class MissionRunner:
 
     def _hand_over(self, spot: tuple[float, float] | None) -> None:
         """The prior's area moves to the check's confirmed spot (or its surest one, as it changes)."""
-        from flightapp.policies.landing.checks import CONFIRM_RADIUS_M
-
         assert self.landing_check is not None
         if spot is None:
             return
-        if self._handover is not None and math.dist(spot, self._handover) <= CONFIRM_RADIUS_M:
+        same_m = self.landing_check.config.confirm_radius_m
+        if self._handover is not None and math.dist(spot, self._handover) <= same_m:
             return  # the same object
         self._handover = spot
-        self._event(f"the {self.landing_check.name} landing check confirmed the target at ({spot[0]:.0f}, "
-                    f"{spot[1]:.0f}) m after {self._refusals} refused stops: the prior's area moves there")
+        self._event("handover", f"the {self.landing_check.name} landing check confirmed the target at "
+                    f"({spot[0]:.0f}, {spot[1]:.0f}) m after {self._refusals} refused stops: the prior's "
+                    "area moves there", check=self.landing_check.name, north_m=spot[0], east_m=spot[1],
+                    refusals=self._refusals)
 
     async def _ask_policy(self, obs: Observation) -> PolicyResult | None:
         """Ask with a deadline. Lockstep: inline (no sim time passes). Wall clock: in a worker thread;
@@ -393,10 +416,11 @@ class MissionRunner:
             try:
                 result = self.policy.predict(obs)
             except PolicyUnavailable as e:
-                self._event(f"policy unavailable: {e}", "WARN")
+                self._event("policy_unavailable", f"policy unavailable: {e}", "WARN", error=str(e))
                 result = None
             except Exception as e:  # a crashing policy must not crash the flight: hover and ask again
-                self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")
+                self._event("policy_error", f"policy error: {type(e).__name__}: {e}", "ERROR",
+                            error_type=type(e).__name__, error=str(e))
                 result = None
         else:
             if self._pending is not None and not self._pending.done():
@@ -410,22 +434,26 @@ class MissionRunner:
                 except TimeoutError:
                     result = None
                 except PolicyUnavailable as e:
-                    self._event(f"policy unavailable: {e}", "WARN")
+                    self._event("policy_unavailable", f"policy unavailable: {e}", "WARN", error=str(e))
                     result = None
                 except Exception as e:  # a crashing policy must not crash the flight
-                    self._event(f"policy error: {type(e).__name__}: {e}", "ERROR")
+                    self._event("policy_error", f"policy error: {type(e).__name__}: {e}", "ERROR",
+                                error_type=type(e).__name__, error=str(e))
                     result = None
         latency = time.perf_counter() - t0
         invalid = None if result is None else _invalid_answer(result)
         if invalid is not None:
             # Never executed, and it does not count as an answer: a policy that keeps producing
             # garbage is as silent as one that produces nothing, and is yielded the same way.
-            self._event(f"policy answer rejected at step {obs.step}: {invalid}", "WARN")
+            self._event("answer_rejected", f"policy answer rejected at step {obs.step}: {invalid}", "WARN",
+                        step=obs.step, why=invalid)
             result = None
         if result is None:
             self._deadline_misses += 1
             if invalid is None:
-                self._event(f"policy missed its {deadline:.2f} s deadline at step {obs.step}", "WARN")
+                self._event("deadline_missed",
+                            f"policy missed its {deadline:.2f} s deadline at step {obs.step}", "WARN",
+                            step=obs.step, deadline_s=deadline)
         else:
             self._last_answer_s = self.clock.now()
         self._last_result = result
@@ -483,7 +511,9 @@ class MissionRunner:
         for tr in decision.transitions:
             self._log_json("/mission/transition", {"from": tr.from_phase.value, "to": tr.to_phase.value,
                                                    "reason": tr.reason, "time_s": tr.time_s, "step": tr.step})
-            self._event(f"{tr.from_phase.value} -> {tr.to_phase.value}: {tr.reason}")
+            self._event("transition", f"{tr.from_phase.value} -> {tr.to_phase.value}: {tr.reason}",
+                        **{"from": tr.from_phase.value, "to": tr.to_phase.value}, reason=tr.reason,
+                        step=tr.step)
         self.latest["phase"] = self.sm.phase
         self.latest["decision"] = decision
         return decision
@@ -513,7 +543,8 @@ class MissionRunner:
                 await self._stop_commanding()
                 return
         except VehicleError as e:
-            self._event(f"vehicle command {cmd.value} failed: {e}", "ERROR")
+            self._event("command_failed", f"vehicle command {cmd.value} failed: {e}", "ERROR",
+                        command=cmd.value, error=str(e))
         if cmd in (Command.FLY_WAYPOINT, Command.HOVER) and self._commanding:
             await self._stream(decision.waypoint if cmd == Command.FLY_WAYPOINT else None, obs, period)
         else:
@@ -526,9 +557,9 @@ class MissionRunner:
             self._expect("offboard")
             await self.vehicle.start_offboard()
             self._offboard = True
-            self._event("offboard started")
+            self._event("offboard_started", "offboard started")
         except VehicleError as e:
-            self._event(f"cannot start offboard: {e}", "ERROR")
+            self._event("offboard_failed", f"cannot start offboard: {e}", "ERROR", error=str(e))
         return self._offboard
 
     async def _stream(self, waypoint: Waypoint | None, obs: Observation | None, period: float) -> None:
@@ -611,7 +642,8 @@ class MissionRunner:
 
     async def _stop_commanding(self) -> None:
         if self._commanding or self._offboard:
-            self._event("operator has control: offboard commands stopped")
+            self._event("operator_control", "operator has control: offboard commands stopped",
+                        reason=self.sm.final_reason)
         self._commanding = False
         self._offboard = False
         await self.vehicle.stop_commanding()
@@ -628,7 +660,7 @@ class MissionRunner:
     def _track(self, tel: Telemetry) -> None:
         # Autopilot announcements (failsafes, injected faults) go into the log as they come.
         for level, text in self.vehicle.status_texts():
-            self._event(f"vehicle: {text}", level)
+            self._event("vehicle_status", f"vehicle: {text}", level, status_text=text)
             self._log_json("/vehicle/status_text", {"level": level, "text": text})
         if not np.all(np.isfinite(tel.position_ned)):
             return
@@ -659,15 +691,17 @@ class MissionRunner:
         if self.log is not None:
             self.log.json(topic, obj, t_ns if t_ns is not None else self._t_ns())
 
-    def _event(self, text: str, level: str = "INFO") -> None:
+    def _event(self, kind: str, text: str, level: str = "INFO", **fields: object) -> None:
+        """kind: a flightapp/logs/schema.py EventKind value (this layer cannot import it), so that tools
+        read what happened from the kind and the fields, never from the text's wording."""
         if self.log is not None:
-            self.log.event(text, level, self._t_ns())
+            self.log.event(kind, text, level, self._t_ns(), **fields)
             if level in ("WARN", "ERROR"):
                 self.log.flush()  # what led up to a safety event must survive whatever comes next
         self.latest.setdefault("events", [])
         events = self.latest["events"]
         assert isinstance(events, list)
-        events.append((self.clock.now(), level, text))
+        events.append((self.clock.now(), level, text, kind))
         del events[:-50]
 
     def _t_ns(self) -> int:

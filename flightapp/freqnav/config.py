@@ -140,11 +140,15 @@ class FreqNavConfig:
     # "this blob is a bus" signal into the vision encoder, which the text-conditioned losses give only
     # for the one named object (the tiny backbone's failures are same-colour objects of another size)
     category_weight: float = 0.0
+    # The category head's classes: the training data's seen categories (held-out ones get no class, so
+    # their cells teach only "none of these", never their own word)
+    category_classes: tuple[str, ...] = ("truck", "car", "van", "bus", "tent", "container")
     dropout: float = 0.0
 
     def __post_init__(self) -> None:
         self.vision_channels = tuple(self.vision_channels)
         self.lora_targets = tuple(self.lora_targets)
+        self.category_classes = tuple(self.category_classes)
         self.dx_range, self.dz_range, self.dyaw_range = (tuple(map(float, r)) for r in
                                                          (self.dx_range, self.dz_range, self.dyaw_range))
         if self.backbone not in ("tiny", "qwen2.5-vl"):

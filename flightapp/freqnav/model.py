@@ -38,7 +38,6 @@ from flightapp.freqnav.grounding import (
     target_mask_loss,
 )
 from flightapp.freqnav.inputs import ActionNormalizer, stack_views, to_tensors
-from flightapp.freqnav.referents import CATEGORY_CLASSES
 from flightapp.freqnav.router import FrequencyTokenRouter, routing_information_loss
 
 
@@ -98,7 +97,7 @@ class FreqNavModel(nn.Module):
         self.action_head = ActionHead(config, h)
         self.grid_mask_head = nn.Linear(h, 1) if config.grid_mask_weight > 0 else None
         self.grid_mask_query = nn.Parameter(torch.zeros(h)) if config.grid_mask_to_queries else None
-        self.category_head = nn.Linear(h, len(CATEGORY_CLASSES)) if config.category_weight > 0 else None
+        self.category_head = nn.Linear(h, len(config.category_classes)) if config.category_weight > 0 else None
         self.normalizer = ActionNormalizer(config)
         self.stage = 0
         self.set_stage(0)

@@ -27,7 +27,7 @@ from flightapp.freqnav.router import BANK_NAMES
 from flightapp.freqnav.sighting import mask_sighting, mask_sightings
 from flightapp.policies.protocol import Observation, PolicyResult
 from mission.action import Waypoint
-from mission.leads import Sighting
+from mission.leads import LeadsConfig, Sighting
 
 
 def _view(img: np.ndarray) -> np.ndarray:
@@ -56,9 +56,11 @@ class FreqNavPolicy:
     needs_prior = True  # trained with a direction prior every step: without an area the runner gives a search pattern's
 
     def __init__(self, model: FreqNavModel, name: str = "freqnav", seed: int = 0, threads: int | None = None,
-                 grounded_threshold: float | None = None) -> None:
+                 grounded_threshold: float | None = None, leads: LeadsConfig | None = None) -> None:
         self._warm: set[str] = set()
         self.name = name
+        # how the target mask becomes the places seen, for the runner's lead tracker (mission/leads.py)
+        self.leads = LeadsConfig() if leads is None else leads
         self.model = model.eval()
         self.seed = seed
         self.threshold = model.config.grounded_threshold if grounded_threshold is None else grounded_threshold
@@ -70,6 +72,10 @@ class FreqNavPolicy:
         self._episode = Episode("")
         self._gen = torch.Generator(device=model.device)
         self.reset("")
+
+    def configs(self) -> dict[str, object]:
+        """This policy's tuning, by mission TOML component name (written to the flight log)."""
+        return {"leads": self.leads}
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs) -> FreqNavPolicy:
@@ -134,8 +140,8 @@ class FreqNavPolicy:
             sightings: tuple[Sighting, ...] = ()
             if pred.target_mask is not None:
                 mask = pred.target_mask[i].float().cpu().numpy()
-                sighting = mask_sighting(mask, o.position_ned, o.yaw_rad, o.altitude_m)
-                sightings = mask_sightings(mask, o.position_ned, o.yaw_rad, o.altitude_m)
+                sighting = mask_sighting(mask, o.position_ned, o.yaw_rad, o.altitude_m, self.leads)
+                sightings = mask_sightings(mask, o.position_ned, o.yaw_rad, o.altitude_m, self.leads)
             out.append(PolicyResult(Waypoint(float(a[0]), float(a[1]), float(a[2])), float(pred.stop_prob[i]),
                                     bool(score > self.threshold), confidence=score,
                                     bank=bank if bank >= 0 else None, heatmap=heat, info=info,
@@ -143,6 +149,7 @@ class FreqNavPolicy:
         return out
 
 
-def load_policy(path: str | Path, name: str = "freqnav", device: str = "cpu") -> FreqNavPolicy:
+def load_policy(path: str | Path, name: str = "freqnav", device: str = "cpu",
+                leads: LeadsConfig | None = None) -> FreqNavPolicy:
     """A FreqNav policy from a checkpoint directory (raises CheckpointError with a one-line message)."""
-    return FreqNavPolicy.from_checkpoint(path, device=device, name=name)
+    return FreqNavPolicy.from_checkpoint(path, device=device, name=name, leads=leads)

@@ -17,9 +17,9 @@ import math
 import numpy as np
 
 from flightapp.common.camera_model import DOWN_CAMERA, FRONT_CAMERA, CameraModel
-from mission.leads import MAX_SIGHTINGS, REJECTED_M, SIGHT_MAX_RANGE_M, SIGHT_PROB, Sighting
+from mission.leads import LeadsConfig, Sighting
 
-MIN_RAY_DOWN = 0.05  # rays flatter than this (about 3 deg below the horizon) have no ground fix
+_DEFAULTS = LeadsConfig()
 
 
 def _cell_rays(cam: CameraModel, rows: int, cols: int) -> np.ndarray:
@@ -37,16 +37,16 @@ def _grid_rays(rows: int, cols: int) -> np.ndarray:
 
 
 def _cell_fixes(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
-                max_range_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Each mask cell's ground fix (north, east) and whether it has one within max_range_m; None when the
-    pose gives no fixes at all."""
+                config: LeadsConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Each mask cell's ground fix (north, east) and whether it has one within the config's
+    sight_max_range_m; None when the pose gives no fixes at all."""
     if not math.isfinite(altitude_m) or altitude_m <= 0.0 or not math.isfinite(yaw_rad):
         return None
     rays = _grid_rays(mask.shape[0] // 2, mask.shape[1])
     down = rays[..., 2]
-    t = altitude_m / np.where(down >= MIN_RAY_DOWN, down, np.nan)
+    t = altitude_m / np.where(down >= config.sight_min_ray_down, down, np.nan)
     fwd, right = t * rays[..., 0], t * rays[..., 1]
-    ok = np.isfinite(t) & (np.hypot(fwd, right) <= max_range_m)
+    ok = np.isfinite(t) & (np.hypot(fwd, right) <= config.sight_max_range_m)
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
     north = float(position_ned[0]) + fwd * cy - right * sy
     east = float(position_ned[1]) + fwd * sy + right * cy
@@ -60,10 +60,10 @@ def _sighting_at(mask: np.ndarray, fixes: tuple[np.ndarray, np.ndarray, np.ndarr
 
 
 def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
-                  max_range_m: float = SIGHT_MAX_RANGE_M) -> Sighting | None:
-    """The best-scored mask cell whose ground fix is within max_range_m, or None if no cell has one."""
+                  config: LeadsConfig = _DEFAULTS) -> Sighting | None:
+    """The best-scored mask cell whose ground fix is within sight_max_range_m, or None if no cell has one."""
     mask = np.asarray(mask, dtype=np.float64)
-    fixes = _cell_fixes(mask, position_ned, yaw_rad, altitude_m, max_range_m)
+    fixes = _cell_fixes(mask, position_ned, yaw_rad, altitude_m, config)
     if fixes is None or not fixes[2].any():
         return None
     r, c = np.unravel_index(int(np.where(fixes[2], mask, -1.0).argmax()), mask.shape)
@@ -71,16 +71,17 @@ def mask_sighting(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, al
 
 
 def mask_sightings(mask: np.ndarray, position_ned: np.ndarray, yaw_rad: float, altitude_m: float,
-                   max_range_m: float = SIGHT_MAX_RANGE_M, min_prob: float = SIGHT_PROB,
-                   apart_m: float = REJECTED_M, limit: int = MAX_SIGHTINGS) -> tuple[Sighting, ...]:
-    """Every place the mask sees the named object: the cells scoring min_prob or more with a ground fix
-    within max_range_m, surest first, each at least apart_m from a surer one (one object covers several
-    cells). When the surest is refused by the landing check, the next may be the target."""
+                   config: LeadsConfig = _DEFAULTS) -> tuple[Sighting, ...]:
+    """Every place the mask sees the named object: the cells scoring sight_prob or more with a ground
+    fix within sight_max_range_m, surest first, each at least rejected_m from a surer one (one object
+    covers several cells), max_sightings at most. When the surest is refused by the landing check, the
+    next may be the target."""
     mask = np.asarray(mask, dtype=np.float64)
-    fixes = _cell_fixes(mask, position_ned, yaw_rad, altitude_m, max_range_m)
+    fixes = _cell_fixes(mask, position_ned, yaw_rad, altitude_m, config)
     if fixes is None:
         return ()
-    ok = fixes[2] & (mask >= min_prob)
+    apart_m, limit = config.rejected_m, config.max_sightings
+    ok = fixes[2] & (mask >= config.sight_prob)
     out: list[Sighting] = []
     for i in np.argsort(-np.where(ok, mask, -1.0), axis=None, kind="stable")[:int(ok.sum())]:
         r, c = np.unravel_index(int(i), mask.shape)

@@ -167,8 +167,8 @@ def build_snapshot(
         "setpoint": None,
         "policy": None,
         "events": [
-            {"time_s": _num(t, 2), "level": lvl, "text": txt}
-            for t, lvl, txt in latest.get("events", [])[-20:]
+            {"time_s": _num(t, 2), "level": lvl, "text": txt, "kind": kind}
+            for t, lvl, txt, kind in latest.get("events", [])[-20:]
         ],
         "operator_log": [] if operator is None else [{"time": t, "event": e} for t, e in operator.log[-20:]],
         "images": None,

@@ -40,9 +40,19 @@ from mcap.well_known import MessageEncoding
 from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
+from flightapp.logs.schema import EventKind, Topics
 from flightapp.logs.writer import COMPRESSION
 
-__all__ = ["LogInfo", "LoggedMessage", "NotMcapError", "inspect", "read_messages", "repair"]
+__all__ = [
+    "LogInfo",
+    "LoggedEvent",
+    "LoggedMessage",
+    "NotMcapError",
+    "inspect",
+    "read_events",
+    "read_messages",
+    "repair",
+]
 
 MAGIC = b"\x89MCAP0\r\n"
 _RECORD_LIMIT = 1 << 30  # a larger length field means garbage, not a real record
@@ -58,6 +68,28 @@ class LoggedMessage(NamedTuple):
     topic: str
     log_time_ns: int
     data: Any  # dict | protobuf message | bytes (unknown encodings)
+
+
+class LoggedEvent(NamedTuple):
+    """One event from ``/event``: its kind (an EventKind, or the string a newer app wrote) and fields."""
+
+    log_time_ns: int
+    kind: EventKind | str
+    level: str
+    text: str
+    fields: dict[str, Any]
+
+    @classmethod
+    def from_message(cls, log_time_ns: int, data: dict[str, Any]) -> LoggedEvent:
+        """The event in one decoded ``/event`` message."""
+        fields = dict(data)
+        kind = str(fields.pop("kind", ""))
+        level, text = str(fields.pop("level", "INFO")), str(fields.pop("text", ""))
+        try:
+            typed: EventKind | str = EventKind(kind)
+        except ValueError:  # a kind this version does not know: kept as written
+            typed = kind
+        return cls(log_time_ns, typed, level, text, fields)
 
 
 @dataclass(frozen=True)
@@ -192,6 +224,14 @@ def read_messages(path: Path | str, topics: Iterable[str] | None = None) -> Iter
             if wanted is not None and channel.topic not in wanted:
                 continue
             yield LoggedMessage(channel.topic, rec.log_time, _decode(channel, scan, rec, factory, decoders))
+
+
+def read_events(path: Path | str) -> Iterator[LoggedEvent]:
+    """Yield the typed events in file order. A log written before events had kinds has no ``/event``
+    topic and yields none (its ``/events`` lines are for people, not for counting)."""
+    for m in read_messages(path, [Topics.EVENT]):
+        if isinstance(m.data, dict):
+            yield LoggedEvent.from_message(m.log_time_ns, m.data)
 
 
 def _decode(

@@ -15,20 +15,17 @@ steps must agree, and the stop decision must agree on at least --min-stop-agreem
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from flightapp.cli.arguments import ArgumentParser
 from flightapp.common.errors import UserError
 
-__all__ = ["LoggedStep", "compare", "load_policy_arg", "load_steps", "main"]
+__all__ = ["LoggedStep", "compare", "load_policy_arg", "load_steps", "run"]
 
 STOP_THRESHOLD = 0.5
 
@@ -304,61 +301,31 @@ def format_report(
     return "\n".join(out)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(
-        prog="flightapp replay", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("file", help="mission log (.mcap)")
-    p.add_argument(
-        "--policy",
-        help="policy name (baseline, oracle, random, fixed) or checkpoint path; "
-        "default: the policy that flew the log",
-    )
-    p.add_argument("--tol-dx", type=float, default=1.0, help="waypoint dx tolerance, m (default 1.0)")
-    p.add_argument("--tol-dz", type=float, default=1.0, help="waypoint dz tolerance, m (default 1.0)")
-    p.add_argument("--tol-dyaw", type=float, default=0.2, help="waypoint dyaw tolerance, rad (default 0.2)")
-    p.add_argument(
-        "--min-agreement",
-        type=float,
-        default=0.9,
-        help="fraction of steps whose waypoint must be within tolerance (default 0.9)",
-    )
-    p.add_argument(
-        "--min-stop-agreement",
-        type=float,
-        default=0.9,
-        help="fraction of steps whose stop decision must agree (default 0.9)",
-    )
-    p.add_argument("--json", action="store_true", help="print {summary, steps, pass} as one JSON object")
-    return p
-
-
-def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
-    steps, config, skipped = load_steps(args.file)
+def run(path: str, policy_name: str | None = None, tol_dx: float = 1.0, tol_dz: float = 1.0,
+        tol_dyaw: float = 0.2, min_agreement: float = 0.9, min_stop_agreement: float = 0.9,
+        as_json: bool = False) -> int:
+    """Replay the log at ``path`` through the named policy (default: the one that flew it) and print the
+    report (one JSON object if ``as_json``); 0 when the policy agrees with the log, 1 when it does not."""
+    steps, config, skipped = load_steps(path)
     if not steps:
-        raise UserError(f"{args.file} holds no replayable steps (no observations with both camera images)")
-    name = args.policy or config.get("policy")
+        raise UserError(f"{path} holds no replayable steps (no observations with both camera images)")
+    name = policy_name or config.get("policy")
     if not name:
         raise UserError("the log does not say which policy flew it: give --policy")
     policy = load_policy_arg(name, config)
-    rows, summary = compare(steps, policy, args.tol_dx, args.tol_dz, args.tol_dyaw)
+    rows, summary = compare(steps, policy, tol_dx, tol_dz, tol_dyaw)
     summary["skipped_missing_images"] = skipped
     summary["policy"] = getattr(policy, "name", name)
     summary["logged_policy"] = config.get("policy")
     passed = (
         summary["compared"] > 0
         and summary["errors"] == 0
-        and (summary["waypoint_agreement"] or 0.0) >= args.min_agreement
-        and (summary["stop_agreement"] or 0.0) >= args.min_stop_agreement
+        and (summary["waypoint_agreement"] or 0.0) >= min_agreement
+        and (summary["stop_agreement"] or 0.0) >= min_stop_agreement
     )
     summary["pass"] = passed
-    if args.json:
+    if as_json:
         print(json.dumps({"summary": summary, "steps": rows, "pass": passed}))
     else:
-        print(format_report(rows, summary, passed, summary["policy"], config.get("policy"), args.file))
+        print(format_report(rows, summary, passed, summary["policy"], config.get("policy"), path))
     return 0 if passed else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

@@ -13,25 +13,24 @@ is derived from the last vehicle state, the transitions and the scenario's groun
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import json
 import math
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from flightapp.cli.arguments import ArgumentParser
 from flightapp.common.errors import UserError
-from mission.leads import LEAD_EVENT
+from flightapp.logs.schema import EventKind, Topics
 
-__all__ = ["SUCCESS_RADIUS_M", "FlightData", "format_summary", "load", "main", "summarise", "summarise_data"]
+if TYPE_CHECKING:
+    from flightapp.logs.reader import LoggedEvent
 
-SUCCESS_RADIUS_M = 20.0  # as flightapp.cli.mission scores a landing
+__all__ = ["SUCCESS_RADIUS_M", "FlightData", "format_summary", "load", "summarise", "summarise_data"]
+
+SUCCESS_RADIUS_M = 20.0  # as `flightapp mission` scores a landing
 FIRST_N = 5  # how many envelope events / warnings are listed individually
 _SKIP_DECODE = {"/camera/front", "/camera/down", "/tf", "/vehicle/pose", "/vehicle/gps"}
 
@@ -54,6 +53,7 @@ class FlightData:
     policy: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
     operator: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
     events: list[tuple[float, str, str]] = field(default_factory=list)  # (t, level, text)
+    typed_events: list[tuple[float, LoggedEvent]] = field(default_factory=list)  # none in older logs
     topic_times: dict[str, list[float]] = field(default_factory=dict)
 
     def t(self, t_ns: int) -> float:
@@ -85,7 +85,7 @@ _LEVEL_NAMES = {0: "UNKNOWN", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "
 
 def load(path: str | Path) -> FlightData:
     """Read a log (finalised or truncated). Raises UserError for a missing or non-MCAP file."""
-    from flightapp.logs.reader import NotMcapError, inspect, read_messages
+    from flightapp.logs.reader import LoggedEvent, NotMcapError, inspect, read_messages
 
     path = Path(path)
     if not path.exists():
@@ -128,6 +128,8 @@ def load(path: str | Path) -> FlightData:
             data.events.append(
                 (t, _LEVEL_NAMES.get(int(getattr(msg, "level", 0)), "INFO"), str(getattr(msg, "message", "")))
             )
+        elif topic == Topics.EVENT and isinstance(msg, dict):
+            data.typed_events.append((t, LoggedEvent.from_message(t_ns, msg)))
     return data
 
 
@@ -355,14 +357,17 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
         if lvl in ("WARN", "ERROR", "FATAL")
     ]
 
-    # the runner's landing-check events (flightapp/flight/runner.py): refused stops, handovers, words not judged,
-    # and the leads followed once stops have been refused
+    # the landing check's events (flightapp/flight/runner.py): refused stops, handovers, an instruction it
+    # cannot judge, and the leads followed once stops have been refused
+    check_kinds = (EventKind.STOP_REFUSED, EventKind.HANDOVER, EventKind.CHECK_INACTIVE)
     check_events: list[dict[str, Any]] = []
+    event_counts: dict[str, int] = {}
     refused = False
-    for t, _, txt in data.events:
-        refused = refused or " refused: " in txt
-        if "landing check" in txt or (refused and txt.startswith(LEAD_EVENT)):
-            check_events.append({"t_s": round(t - start_t, 2), "text": txt})
+    for t, e in data.typed_events:
+        event_counts[str(e.kind)] = event_counts.get(str(e.kind), 0) + 1
+        refused = refused or e.kind == EventKind.STOP_REFUSED
+        if e.kind in check_kinds or (refused and e.kind == EventKind.LEAD_STARTED):
+            check_events.append({"t_s": round(t - start_t, 2), "kind": str(e.kind), "text": e.text})
 
     note = None
     if not data.finalised:
@@ -418,11 +423,12 @@ def summarise_data(data: FlightData) -> dict[str, Any]:
         "banks": banks,
         "warnings": {"count": len(warnings), "first": warnings[:FIRST_N]},
         "landing_check": {
-            "refused": sum(" refused: " in e["text"] for e in check_events),
-            "handovers": sum("moves there" in e["text"] for e in check_events),
-            "leads": sum(e["text"].startswith(LEAD_EVENT) for e in check_events),
+            "refused": sum(e["kind"] == EventKind.STOP_REFUSED for e in check_events),
+            "handovers": sum(e["kind"] == EventKind.HANDOVER for e in check_events),
+            "leads": sum(e["kind"] == EventKind.LEAD_STARTED for e in check_events),
             "first": check_events[:FIRST_N],
         },
+        "event_kinds": dict(sorted(event_counts.items())),
         "topics": topics,
     }
 
@@ -502,34 +508,3 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"    {topic:<20} {t['count']:>6}  {_fmt(t['rate_hz'], ' Hz'):>9}  {gap}")
     lines.append(f"  log       {s['file']} ({'finalised' if s['finalised'] else 'salvaged, not finalised'})")
     return "\n".join(lines)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = ArgumentParser(
-        prog="flightapp review", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("file", help="mission log (.mcap), finalised or truncated")
-    p.add_argument("--plot", metavar="OUT.png", help="also draw a Flight-Review-style figure")
-    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    return p
-
-
-def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
-    data = load(args.file)
-    summary = summarise_data(data)
-    if args.plot:
-        from flightapp.logs.plot import plot
-
-        summary["plot"] = str(plot(data, args.plot, summary))
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        print(format_summary(summary))
-        if args.plot:
-            print(f"  plot      {summary['plot']}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))

@@ -26,9 +26,7 @@ from textual.binding import Binding
 from textual.containers import Horizontal, Vertical
 from textual.widgets import Footer, Header, RichLog, Static
 
-from flightapp.cli.arguments import ArgumentParser, int_in
 from flightapp.logs.monitor_link import (
-    DEFAULT_PORT,
     MonitorClient,
     _ImageCache,
     build_snapshot,
@@ -42,7 +40,6 @@ __all__ = [
     "RemoteSource",
     "fly_with_monitor",
     "image_to_text",
-    "monitor_main",
     "run_monitor",
 ]
 
@@ -391,26 +388,3 @@ async def fly_with_monitor(runner: Any, operator: Any = None):  # type: ignore[n
 def run_monitor(port: int, host: str = "127.0.0.1") -> None:
     """The dashboard for a mission in another process (``flightapp monitor --port P``)."""
     MissionMonitor(RemoteSource(port, host)).run()
-
-
-def monitor_main(argv: list[str]) -> int:
-    """``flightapp monitor [--port P]``."""
-    p = ArgumentParser(
-        prog="flightapp monitor",
-        description="attach the dashboard to a running mission (started with a monitor port) over loopback",
-    )
-    p.add_argument("--port", type=int_in(1, 65535), default=DEFAULT_PORT,
-                   help=f"monitor port (default {DEFAULT_PORT})")
-    args = p.parse_args(argv)
-    import socket
-
-    try:
-        socket.create_connection(("127.0.0.1", args.port), timeout=2.0).close()
-    except OSError:
-        from flightapp.common.errors import UserError
-
-        raise UserError(
-            f"no mission monitor on 127.0.0.1:{args.port} (start the mission with a monitor port)"
-        ) from None
-    run_monitor(args.port)
-    return 0

@@ -44,6 +44,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from flightapp.logs.schema import EventKind, Topics
+
 try:  # lz4 is a dependency of `mcap` itself, so this normally succeeds
     import lz4.frame  # noqa: F401
 
@@ -57,7 +59,6 @@ __all__ = [
     "MAX_CHUNK_AGE_S",
     "FlightLog",
     "LogError",
-    "Topics",
     "json_safe",
     "ned_to_enu",
     "slugify",
@@ -74,24 +75,6 @@ MAP_FRAME = "map"
 BASE_FRAME = "base_link"
 
 
-class Topics:
-    """Topic names used by the flight app (one place, so writers and readers agree)."""
-
-    MISSION_SPEC = "/mission/spec"
-    MISSION_CONFIG = "/mission/config"
-    MISSION_TRANSITION = "/mission/transition"
-    MISSION_OUTCOME = "/mission/outcome"
-    VEHICLE_STATE = "/vehicle/state"
-    VEHICLE_POSE = "/vehicle/pose"
-    VEHICLE_GPS = "/vehicle/gps"
-    TF = "/tf"
-    OBSERVATION = "/observation"
-    POLICY_OUTPUT = "/policy/output"
-    SETPOINT = "/setpoint"
-    OPERATOR_EVENT = "/operator/event"
-    EVENTS = "/events"
-
-
 class LogError(OSError):
     """The flight log cannot be created or written (the CLI maps this to exit code 2)."""
 
@@ -104,6 +87,10 @@ _LEVELS = {
     "ERROR": Log.ERROR,
     "FATAL": Log.FATAL,
     "CRITICAL": Log.FATAL,
+}
+# one spelling per level on /event, whichever alias the caller used
+_LEVEL_NAMES = {
+    Log.DEBUG: "DEBUG", Log.INFO: "INFO", Log.WARNING: "WARN", Log.ERROR: "ERROR", Log.FATAL: "FATAL"
 }
 
 
@@ -379,12 +366,17 @@ class FlightLog:
         )
         self._write_proto(Topics.VEHICLE_GPS, msg, t)
 
-    def event(self, text: str, level: str = "INFO", t_ns: int | None = None) -> None:
-        """Log a human-readable line as foxglove.Log on ``/events`` (Log panel)."""
+    def event(
+        self, kind: EventKind | str, text: str, level: str = "INFO", t_ns: int | None = None, **fields: Any
+    ) -> None:
+        """Log an event: the human-readable line as foxglove.Log on ``/events`` (Log panel), and
+        ``{"kind", "level", "text", **fields}`` as JSON on ``/event`` (flightapp.logs.schema)."""
         t = self.clock_ns() if t_ns is None else int(t_ns)
         level_id = _LEVELS.get(level.upper(), Log.UNKNOWN)
         msg = Log(timestamp=_stamp(t), level=level_id, message=text, name="flightapp")
         self._write_proto(Topics.EVENTS, msg, t)
+        self.json(Topics.EVENT, {"kind": str(kind), "level": _LEVEL_NAMES.get(level_id, "UNKNOWN"),
+                                 "text": text, **fields}, t)
 
     def json(self, topic: str, obj: dict[str, Any], t_ns: int | None = None) -> None:
         """Log a dict on a JSON channel (schema "flightapp.<TopicName>", permissive).

@@ -8,6 +8,7 @@ import numpy as np
 
 from flightapp.common.errors import UserError
 from flightapp.common.paths import CHECKPOINT_DIR
+from flightapp.policies.overrides import ConfigTables, check_components, configured
 from flightapp.policies.protocol import Observation, Policy, PolicyResult
 from mission.action import DEFAULT_ACTION_SPEC, Waypoint
 
@@ -50,28 +51,43 @@ def policy_names() -> tuple[str, ...]:
     return ("freqnav-assisted", "freqnav", "freqnav-unrouted", "baseline", "random", "fixed")
 
 
-def make_policy(name: str, checkpoint: str | Path | None = None) -> Policy:
+def make_policy(name: str, checkpoint: str | Path | None = None,
+                config_overrides: ConfigTables | None = None) -> Policy:
     """Build a policy by name; its code is imported only when it is built.
 
     freqnav / freqnav-unrouted / freqnav-assisted load the checkpoint shipped in the package unless
-    `checkpoint` is given (freqnav-assisted: FreqNav with the baseline's search, flightapp/policies/assisted/)."""
+    `checkpoint` is given (freqnav-assisted: FreqNav with the baseline's search, flightapp/policies/assisted/).
+    `config_overrides`: the mission's ``[config.<component>]`` tables (flightapp/policies/overrides.py),
+    applied to the tuning of the parts the policy has."""
+    check_components(config_overrides)
     if name == "freqnav-assisted":
+        from flightapp.policies.assisted.config import AssistedConfig
         from flightapp.policies.assisted.policy import SearchAssistedPolicy
+        from flightapp.policies.baseline.config import BaselineConfig
+        from flightapp.policies.baseline.policy import ColourBaselinePolicy
+        from flightapp.policies.landing.config import LandingCheckConfig
 
-        return SearchAssistedPolicy(make_policy("freqnav", checkpoint))
+        return SearchAssistedPolicy(
+            make_policy("freqnav", checkpoint, config_overrides),
+            ColourBaselinePolicy(config=configured(BaselineConfig(), config_overrides, "baseline")),
+            config=configured(AssistedConfig(), config_overrides, "assisted"),
+            landing=configured(LandingCheckConfig(), config_overrides, "landing"))
     if name in SHIPPED_CHECKPOINTS:
         from flightapp.freqnav.checkpoint import CheckpointError
         from flightapp.freqnav.policy import load_policy
+        from mission.leads import LeadsConfig
 
         path = Path(checkpoint) if checkpoint is not None else SHIPPED_CHECKPOINTS[name]
+        leads = configured(LeadsConfig(), config_overrides, "leads")
         try:
-            return load_policy(path, name=name)
+            return load_policy(path, name=name, leads=leads)
         except CheckpointError as e:
             raise UserError(str(e)) from None
     if name == "baseline":
+        from flightapp.policies.baseline.config import BaselineConfig
         from flightapp.policies.baseline.policy import ColourBaselinePolicy
 
-        return ColourBaselinePolicy()
+        return ColourBaselinePolicy(config=configured(BaselineConfig(), config_overrides, "baseline"))
     if name == "random":
         return RandomPolicy()
     if name == "fixed":

@@ -14,7 +14,6 @@ error reply and never takes the server down; oversized frames close that connect
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import hmac
 import json
@@ -29,7 +28,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from flightapp.cli.arguments import ArgumentParser, int_in
 from flightapp.common.errors import UserError
 from flightapp.common.net import is_loopback
 from flightapp.policies.protocol import Observation, PolicyResult
@@ -375,30 +373,9 @@ def _sighting_field(s: Sighting) -> list[Any]:
     return [float(s.north_m), float(s.east_m), float(s.prob), s.view]
 
 
-# -- CLI ------------------------------------------------------------------------------------------
-def main(argv: list[str]) -> int:
-    p = ArgumentParser(prog="flightapp serve", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback; others need --token)")
-    p.add_argument("--port", type=int_in(0, 65535), default=DEFAULT_PORT)
-    p.add_argument("--policy", default="freqnav",
-                   help="freqnav (default), freqnav-unrouted, freqnav-assisted, baseline, random, fixed")
-    p.add_argument("--checkpoint", metavar="DIR", help="FreqNav checkpoint (default: the shipped one)")
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--token", help="shared token the vehicles must present (required off loopback)")
-    p.add_argument("--max-batch", type=int_in(1), default=8)
-    a = p.parse_args(argv)
-    if a.device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise UserError("--device cuda: no CUDA device here")
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    config = ServerConfig(a.host, a.port, a.token, max_batch=a.max_batch)
-    if not is_loopback(a.host) and not a.token:
-        raise UserError(f"listening on {a.host} needs a shared token (--token); without one the server "
-                        "binds to loopback only")
-    model = load_served(a.policy, a.checkpoint, a.device)
+def serve(policy: str, checkpoint: str | None, device: str, config: ServerConfig) -> int:
+    """Load the policy and serve it until SIGINT or SIGTERM."""
+    model = load_served(policy, checkpoint, device)
     return asyncio.run(_serve(model, config))
 
 

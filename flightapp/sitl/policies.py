@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from flightapp.common.errors import UserError
+from flightapp.policies.overrides import ConfigTables
 from flightapp.policies.protocol import Policy
 from flightapp.policies.registry import make_policy, policy_names
 from sim.scenario import Scenario
@@ -16,8 +17,10 @@ def sim_policy_names() -> tuple[str, ...]:
     return (*policy_names(), "oracle")
 
 
-def make_sim_policy(name: str, scenario: Scenario | None, checkpoint: str | Path | None = None) -> Policy:
-    """The registry's policy, or the oracle flying the scenario's expert path."""
+def make_sim_policy(name: str, scenario: Scenario | None, checkpoint: str | Path | None = None,
+                    config_overrides: ConfigTables | None = None) -> Policy:
+    """The registry's policy (its tuning overridden by the mission's ``[config.<component>]`` tables),
+    or the oracle flying the scenario's expert path."""
     if name == "oracle":
         if scenario is None:
             raise UserError("the oracle policy needs a simulated scenario (it reads the ground truth)")
@@ -26,4 +29,4 @@ def make_sim_policy(name: str, scenario: Scenario | None, checkpoint: str | Path
         return OraclePolicy(scenario)
     if name not in policy_names():
         raise UserError(f"unknown policy {name!r} (choose from {', '.join(sim_policy_names())})")
-    return make_policy(name, checkpoint)
+    return make_policy(name, checkpoint, config_overrides)

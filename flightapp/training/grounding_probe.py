@@ -11,14 +11,12 @@ moves its target mask onto that object's cells.
 
 from __future__ import annotations
 
-import argparse
 import math
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from flightapp.cli.arguments import ArgumentParser
 from flightapp.common.errors import UserError
 
 
@@ -101,23 +99,11 @@ def _mean(parts: list[tuple[int, HeadRates]]) -> HeadRates:
     return HeadRates(*(avg(f.name) for f in fields(HeadRates)))
 
 
-def main(argv: list[str]) -> int:
-    from flightapp.policies.registry import SHIPPED_CHECKPOINTS
-
-    p = ArgumentParser(prog="flightapp probe", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINTS["freqnav"]),
-                   help="FreqNav checkpoint directory (default: the shipped routed one)")
-    p.add_argument("--data", nargs="+", required=True, help="dataset directories from flightapp collect")
-    p.add_argument("--samples", type=int, default=96, help="visible-target samples to probe")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--max-distance", type=float, default=float("inf"),
-                   help="only samples within this horizontal distance of the target, m (where landing is decided)")
-    a = p.parse_args(argv)
-    if a.samples < 1:
-        raise UserError("--samples must be at least 1")
-    passes = probe(Path(a.checkpoint), [Path(d) for d in a.data], a.samples, a.seed, max_distance_m=a.max_distance)
-    print(f"{passes['true'][1]} visible-target samples, {a.checkpoint}")
+def run(checkpoint: str, data: list[str], samples: int = 96, seed: int = 1,
+        max_distance: float = float("inf")) -> int:
+    """`probe`, then print one line per pass."""
+    passes = probe(Path(checkpoint), [Path(d) for d in data], samples, seed, max_distance_m=max_distance)
+    print(f"{passes['true'][1]} visible-target samples, {checkpoint}")
     print("instruction          n  grounded>0.5  grounded mean  stop>0.5  mask peak  mask on named")
     for name, (r, n) in passes.items():
         peak = "        -" if math.isnan(r.mask_peak_mean) else f"{r.mask_peak_mean:>9.2f}"

@@ -25,7 +25,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from flightapp.cli.arguments import ArgumentParser, float_above, int_in
 from flightapp.common.errors import UserError
 
 if TYPE_CHECKING:
@@ -260,55 +259,39 @@ def load_size_view(model: FreqNavModel, path: Path, init_sha256: str | None) -> 
     view.load_state_dict(state, strict=False)
 
 
-def main(argv: list[str]) -> int:
-    p = ArgumentParser(prog="flightapp pretrain-size-view", description=__doc__)
-    p.add_argument("--init", default="flightapp/checkpoints/freqnav-tiny",
-                   help="the checkpoint whose text projection the size view's FiLM reads (and that train "
-                        "--init will fine-tune)")
-    p.add_argument("--out", default="runs/size-view.safetensors")
-    p.add_argument("--split", default="seen", choices=("seen", "wide", "broad"),
-                   help="training split whose worlds (ground styles, categories, colours) are rendered")
-    p.add_argument("--worlds", type=int_in(1), default=3000,
-                   help="worlds to render for training (about 9 objects each)")
-    p.add_argument("--test-worlds", type=int_in(1), default=300,
-                   help="held-out worlds for the printed accuracy")
-    p.add_argument("--randomize", action="store_true",
-                   help="recolour each training world's ground, as collect --randomize does (the held-out "
-                        "worlds keep their styles' own)")
-    p.add_argument("--steps", type=int_in(1), default=3000)
-    p.add_argument("--batch-size", type=int_in(1), default=32, help="views per step (each asked three times)")
-    p.add_argument("--lr", type=float_above(0.0), default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int_in(0), default=0, help="torch CPU threads (0 = torch's default)")
-    a = p.parse_args(argv)
+def run(init: str, out: str, split: str = "seen", worlds: int = 3000, test_worlds: int = 300,
+        randomize: bool = False, steps: int = 3000, batch_size: int = 32, lr: float = 1e-3, seed: int = 0,
+        threads: int = 0) -> int:
+    """Render the views, pretrain the size view of ``init``'s model on them, write it to ``out`` and
+    print the held-out scores."""
     import torch
 
     from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, read_meta
     from sim.scenario import SPLITS
 
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    if threads:
+        torch.set_num_threads(threads)
     try:
-        model = load_checkpoint(a.init, config_changes={"size_view": True})
-        init_sha = str(read_meta(a.init).get("sha256", ""))
+        model = load_checkpoint(init, config_changes={"size_view": True})
+        init_sha = str(read_meta(init).get("sha256", ""))
     except (CheckpointError, ValueError) as e:
         raise UserError(str(e)) from None
     t0 = time.perf_counter()
-    rng = np.random.default_rng(a.seed)
-    train_views = render_object_views(a.split, TRAIN_SEED_BASE, a.worlds, rng, progress=True,
-                                      randomize=a.randomize)
-    test_views = render_object_views(a.split, TEST_SEED_BASE, a.test_worlds, rng, progress=True)
+    rng = np.random.default_rng(seed)
+    train_views = render_object_views(split, TRAIN_SEED_BASE, worlds, rng, progress=True,
+                                      randomize=randomize)
+    test_views = render_object_views(split, TEST_SEED_BASE, test_worlds, rng, progress=True)
     print(f"rendered {len(train_views.category)} training and {len(test_views.category)} held-out views "
           f"in {time.perf_counter() - t0:.0f} s")
-    split = SPLITS[a.split]
-    _, s = pretrain(model, train_views, test_views, tuple(split["categories"]), tuple(split["colours"]),
-                    a.steps, a.batch_size, a.lr, a.seed, progress=True)
-    save_size_view(model, Path(a.out), {"init_sha256": init_sha, "split": a.split, "steps": str(a.steps),
-                                        "randomize": str(a.randomize),
-                                        "held_out_accuracy": f"{s.accuracy:.1f}"})
+    vocabulary = SPLITS[split]
+    _, s = pretrain(model, train_views, test_views, tuple(vocabulary["categories"]),
+                    tuple(vocabulary["colours"]), steps, batch_size, lr, seed, progress=True)
+    save_size_view(model, Path(out), {"init_sha256": init_sha, "split": split, "steps": str(steps),
+                                      "randomize": str(randomize),
+                                      "held_out_accuracy": f"{s.accuracy:.1f}"})
     print(f"held out: accuracy {s.accuracy:.1f} %, own category accepted {s.own_accepted:.1f} %, "
           f"a category within 25 % of its length rejected {s.near_size_rejected:.1f} % (n={s.near_size_n}), "
           f"another colour rejected {s.other_colour_rejected:.1f} %; "
           f"{time.perf_counter() - t0:.0f} s in all")
-    print(f"size view: {a.out}")
+    print(f"size view: {out}")
     return 0

@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-from flightapp.cli.arguments import ArgumentParser, float_above, int_in
 from flightapp.common.errors import UserError
 from sim.world import WorldObject
 
@@ -357,69 +356,59 @@ def attribute_report(model, test: VerifierViews) -> list[str]:  # type: ignore[n
     return lines
 
 
-def main(argv: list[str]) -> int:
-    from flightapp.policies.landing.verifier import DEFAULT_THRESHOLD, save_verifier
-
-    p = ArgumentParser(prog="flightapp train-verifier", description=__doc__)
-    p.add_argument("--out", default="runs/verifier", help="checkpoint directory")
-    p.add_argument("--worlds", type=int_in(1), default=3000,
-                   help="training worlds (about 13 views each; 3000, with 5000 steps, made the shipped one)")
-    p.add_argument("--test-worlds", type=int_in(1), default=300)
-    p.add_argument("--splits", nargs="+", default=["seen", "broad"], choices=("seen", "wide", "broad"),
-                   help="training splits, taken in turn (broad's other categories teach 'other')")
-    p.add_argument("--randomize", action="store_true", help="recolour each training world's ground")
-    p.add_argument("--attributes-for", metavar="DIR",
-                   help="fit only the attribute head, on DIR's frozen verifier (held out: unseen-object)")
-    p.add_argument("--steps", type=int_in(1), default=5000)
-    p.add_argument("--batch-size", type=int_in(1), default=64,
-                   help="the classifier's (the attribute head fits batches of 256)")
-    p.add_argument("--lr", type=float_above(0.0), default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int_in(0), default=0, help="torch CPU threads (0 = torch's default)")
-    a = p.parse_args(argv)
+def run(out: str, worlds: int = 3000, test_worlds: int = 300, splits: tuple[str, ...] = ("seen", "broad"),
+        randomize: bool = False, attributes_for: str | None = None, steps: int = 5000, batch_size: int = 64,
+        lr: float = 1e-3, seed: int = 0, threads: int = 0) -> int:
+    """Render the views, train the verifier (or, given ``attributes_for``, only the attribute head of
+    that verifier), write it to ``out`` and print the held-out scores."""
     import torch
 
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    from flightapp.policies.landing.config import LandingCheckConfig
+    from flightapp.policies.landing.verifier import save_verifier
+
+    if threads:
+        torch.set_num_threads(threads)
     t0 = time.perf_counter()
-    rng = np.random.default_rng(a.seed)
-    splits = tuple(a.splits)
-    if a.attributes_for:
-        return _fit_attributes(a, splits, rng, t0)
-    train = render_views(splits, TRAIN_SEED_BASE, a.worlds, rng, a.randomize, progress=True)
-    test = render_views(splits, TEST_SEED_BASE, a.test_worlds, rng, False, progress=True)
+    rng = np.random.default_rng(seed)
+    splits = tuple(splits)
+    if attributes_for:
+        return _fit_attributes(attributes_for, out, splits, worlds, test_worlds, randomize, steps, lr, seed,
+                               rng, t0)
+    train = render_views(splits, TRAIN_SEED_BASE, worlds, rng, randomize, progress=True)
+    test = render_views(splits, TEST_SEED_BASE, test_worlds, rng, False, progress=True)
     print(f"rendered {len(train.views)} training and {len(test.views)} held-out views "
           f"in {time.perf_counter() - t0:.0f} s")
-    model = train_verifier(train, test, a.steps, a.batch_size, a.lr, a.seed, progress=True)
-    s = score(model, test, DEFAULT_THRESHOLD)
-    save_verifier(model, Path(a.out), {"splits": " ".join(splits), "worlds": str(a.worlds),
-                                       "steps": str(a.steps), "randomize": str(a.randomize)})
+    model = train_verifier(train, test, steps, batch_size, lr, seed, progress=True)
+    s = score(model, test, LandingCheckConfig().verifier_threshold)  # the learned check's bar
+    save_verifier(model, Path(out), {"splits": " ".join(splits), "worlds": str(worlds),
+                                     "steps": str(steps), "randomize": str(randomize)})
     print(f"held out: category {s.category_accuracy:.1f} %, colour {s.colour_accuracy:.1f} %; "
-          f"own accepted {s.own_accepted:.1f} %, another category rejected {s.other_category_rejected:.1f} %, "
-          f"another colour rejected {s.other_colour_rejected:.1f} %, empty ground rejected "
-          f"{s.empty_rejected:.1f} %; {time.perf_counter() - t0:.0f} s in all")
+          f"own accepted {s.own_accepted:.1f} %, another category rejected "
+          f"{s.other_category_rejected:.1f} %, another colour rejected {s.other_colour_rejected:.1f} %, "
+          f"empty ground rejected {s.empty_rejected:.1f} %; {time.perf_counter() - t0:.0f} s in all")
     print("accepted, named <- shown: " + ", ".join(f"{k} {v:.0f} %" for k, v in s.confusions.items()))
-    print(f"verifier: {a.out}")
+    print(f"verifier: {out}")
     return 0
 
 
-def _fit_attributes(a, splits: tuple[str, ...], rng: np.random.Generator,  # type: ignore[no-untyped-def]
+def _fit_attributes(attributes_for: str, out: str, splits: tuple[str, ...], worlds: int, test_worlds: int,
+                    randomize: bool, steps: int, lr: float, seed: int, rng: np.random.Generator,
                     t0: float) -> int:
     from flightapp.policies.landing.verifier import VerifierError, load_verifier, save_verifier
 
     try:
-        base = load_verifier(a.attributes_for)
+        base = load_verifier(attributes_for)
     except VerifierError as e:
         raise UserError(str(e)) from None
-    train = render_views(splits, TRAIN_SEED_BASE, a.worlds, rng, a.randomize, progress=True,
+    train = render_views(splits, TRAIN_SEED_BASE, worlds, rng, randomize, progress=True,
                          paint_share=PAINT_SHARE)
-    test = render_views(("unseen-object",), TEST_SEED_BASE, a.test_worlds, rng, False, progress=True)
+    test = render_views(("unseen-object",), TEST_SEED_BASE, test_worlds, rng, False, progress=True)
     print(f"rendered {len(train.views)} training and {len(test.views)} unseen-object views "
           f"in {time.perf_counter() - t0:.0f} s")
-    model = fit_attribute_head(base, train, a.steps, a.seed, progress=True, lr=a.lr)
+    model = fit_attribute_head(base, train, steps, seed, progress=True, lr=lr)
     for line in attribute_report(model, test):
         print("held out: " + line)
-    save_verifier(model, Path(a.out), {"attributes_for": str(a.attributes_for), "splits": " ".join(splits),
-                                       "worlds": str(a.worlds), "steps": str(a.steps)})
-    print(f"verifier with attribute head: {a.out} ({time.perf_counter() - t0:.0f} s in all)")
+    save_verifier(model, Path(out), {"attributes_for": str(attributes_for), "splits": " ".join(splits),
+                                     "worlds": str(worlds), "steps": str(steps)})
+    print(f"verifier with attribute head: {out} ({time.perf_counter() - t0:.0f} s in all)")
     return 0

@@ -44,6 +44,9 @@ Method
    the front camera's useful swath. ``grounded`` is True while a plausible candidate is seen
    (front or down view); stop_prob is 0 unless the target is confirmed.
 
+The numbers above are the defaults of BaselineConfig (flightapp/policies/baseline/config.py), which
+the mission TOML's ``[config.baseline]`` table overrides.
+
 ``confidence`` is the tracked candidate's score, ``info`` holds the detection details (view, pixel
 centroid, metres offset, size estimate, votes, mode) and ``heatmap`` is a 16 x 8 grid of the colour
 mask over the stacked front (top) and down (bottom) views.
@@ -58,6 +61,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.protocol import Observation, PolicyResult
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint
 from mission.search import expanding_square, parse_compass
@@ -65,35 +69,8 @@ from sim.camera import DOWN_CAMERA, FRONT_CAMERA
 from sim.scenario import parse_target
 from sim.world import CATEGORY_SIZES, COLOURS
 
-# -- tunables (generic, not per scenario) ------------------------------------------------------------
-CRUISE_ALT_M = 25.0  # search / transit altitude: above the clutter (<= 18 m)
-FINAL_ALT_M = 12.0  # descend toward this over a confirmed target
-DESCENT_RADIUS_M = 15.0  # start descending when a confirmed target is this close horizontally
-STOP_RADIUS_M = 2.5  # stop when centred this well ...
-STOP_MAX_ALT_M = 16.0  # ... and this low
-CRUISE_SPEED_M = 5.0  # per 1 s step (the envelope's horizontal speed limit)
-SLOW_RADIUS_M = 15.0
-MAX_TURN_WHILE_MOVING = math.radians(60.0)
-SEARCH_LANE_M = 150.0  # expanding square lane spacing (front camera swath at ~100 m range)
-WAYPOINT_REACHED_M = 20.0
-MIN_BLOB_PX = 3
-PX_PAD = -0.5  # minAreaRect of pixel centres -> extent
-
-SIZE_TOL = 0.30  # log-size tolerance of a footprint fit (+ pixel quantisation)
-VOTE_MAX_SPEED_M_S = 2.0  # size votes only from a steady vehicle
-ACCEPT_MARGIN = 0.03  # the named category must fit (nearly) best: a van is not a car
-ACCEPT_VOTES = 2
-REJECT_VOTES = 2
-MISS_STEPS = 4
-TILT_PER_M_S = math.radians(1.1)  # steady lean of the airframe per m/s of airspeed
-FRONT_MAX_RANGE_M = 260.0
-HINT_MAX_PENALTY_M = 120.0  # farther ground fixes are too uncertain to use
-DOWN_GATE_M = 10.0  # nadir fixes of one object fall within this of each other
-FRONT_RANGE_GATE = math.log(1.6)  # front-view ranges agree within this factor
-BRAKE_M_S2 = 1.5  # forward speed may drop this much per step ...
-ACCEL_M_S2 = 1.5  # ... and rise this much  # over a candidate this many steps without seeing it in the down view: drop it
-
 _GREYS = ("white", "silver")
+_DEFAULTS = BaselineConfig()
 
 
 def accepted_goal(info: dict[str, Any]) -> tuple[float, float] | None:
@@ -112,19 +89,23 @@ def _sinc(x: float) -> float:
 
 # -- colour segmentation ----------------------------------------------------------------------------
 
-def colour_masks(img: np.ndarray, rgb: tuple[int, int, int], sides: bool) -> np.ndarray:
+def colour_masks(img: np.ndarray, rgb: tuple[int, int, int], sides: bool,
+                 config: BaselineConfig = _DEFAULTS) -> np.ndarray:
     """uint8 mask (255 = match) of pixels that are the colour `rgb` (lit, or shaded when `sides`)."""
+    cfg = config
     p = img.reshape(-1, 3).astype(np.float32)
     c = np.asarray(rgb, np.float32)
     cn = float(np.linalg.norm(c))
     k = (p @ c) / (cn * cn)
     resid = np.linalg.norm(p - k[:, None] * c[None, :], axis=1)
-    m = (k > 0.88) & (k < 1.08) & (resid < 5.0 + 0.03 * cn)
-    if float(c.max() - c.min()) < 40.0:
+    m = ((k > cfg.lit_gain_min) & (k < cfg.lit_gain_max)
+         & (resid < cfg.lit_resid_levels + cfg.resid_fraction * cn))
+    if float(c.max() - c.min()) < cfg.achromatic_spread:
         # Achromatic (white, black, silver): hue says nothing, so ask for the colour itself.
-        m &= np.abs(p - c).max(axis=1) <= 6.0
+        m &= np.abs(p - c).max(axis=1) <= cfg.achromatic_tol
     if sides:
-        m |= (k >= 0.45) & (k <= 0.88) & (resid < 3.0 + 0.03 * k * cn)
+        m |= ((k >= cfg.shade_gain_min) & (k <= cfg.lit_gain_min)
+              & (resid < cfg.shade_resid_levels + cfg.resid_fraction * k * cn))
     return (m.reshape(img.shape[:2]).astype(np.uint8)) * 255
 
 # -- detections ---------------------------------------------------------------------------------------
@@ -162,15 +143,16 @@ def tilt_rotation(pitch_down_rad: float, roll_right_rad: float) -> np.ndarray:
     Rr = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
     return Rp @ Rr
 
-def estimated_tilt(obs: Observation) -> np.ndarray:
+def estimated_tilt(obs: Observation, config: BaselineConfig = _DEFAULTS) -> np.ndarray:
     """The vehicle's attitude is not observed: estimate it from the body velocity (a multirotor leans
-    into its flight direction, about TILT_PER_M_S per m/s against drag)."""
+    into its flight direction, about tilt_per_m_s_deg per m/s against drag)."""
     c, s = math.cos(obs.yaw_rad), math.sin(obs.yaw_rad)
     v = obs.velocity_ned
     fwd, right = c * v[0] + s * v[1], -s * v[0] + c * v[1]
     if not (math.isfinite(fwd) and math.isfinite(right)):
         return np.eye(3)
-    return tilt_rotation(TILT_PER_M_S * fwd, TILT_PER_M_S * right)
+    tilt = config.tilt_per_m_s_rad
+    return tilt_rotation(tilt * fwd, tilt * right)
 
 def _components(mask: np.ndarray):  # type: ignore[no-untyped-def]
     n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
@@ -178,21 +160,22 @@ def _components(mask: np.ndarray):  # type: ignore[no-untyped-def]
         yield i, labels, stats[i], cents[i]
 
 def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
-                tilt: np.ndarray | None = None) -> list[Detection]:
+                tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS) -> list[Detection]:
     """Named-colour blobs in the nadir view, measured in metres and classified by footprint size."""
+    cfg = config
     cam = DOWN_CAMERA
-    mask = colour_masks(img, COLOURS[colour], sides=False)
+    mask = colour_masks(img, COLOURS[colour], sides=False, config=cfg)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     out = []
     h_named = CATEGORY_SIZES[category][2] if category else 2.0
     for i, labels, st, cen in _components(mask):
         x, y, w, h, area = (int(s) for s in st)
-        if area < MIN_BLOB_PX:
+        if area < cfg.min_blob_px:
             continue
         ys, xs = np.nonzero(labels[y:y + h, x:x + w] == i)
         pts = np.stack([xs + x, ys + y], axis=1).astype(np.float32)
         (_, _), (rw, rh), _ = cv2.minAreaRect(pts)
-        lpx, wpx = max(max(rw, rh) + PX_PAD, 1.0), max(min(rw, rh) + PX_PAD, 1.0)
+        lpx, wpx = max(max(rw, rh) + cfg.px_pad, 1.0), max(min(rw, rh) + cfg.px_pad, 1.0)
         fill = area / max(lpx * wpx, 1.0)
         border = x <= 0 or y <= 0 or x + w >= cam.width or y + h >= cam.height
         z = max(altitude_m - h_named, 1.0)
@@ -211,25 +194,28 @@ def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: 
                 fits[cat] = abs(math.log(lpx * zc / cam.fx / L)) + abs(math.log(wpx * zc / cam.fx / W))
             best = min(fits, key=fits.__getitem__)
             det.best_category, det.fit = best, fits[category]
-            tol = SIZE_TOL + 1.5 / max(wpx, 1.0) + 1.5 / max(lpx, 1.0)
-            too_big = lpx * z / cam.fx > 1.25 * CATEGORY_SIZES[category][0] + 1.0
+            tol = cfg.size_tol + cfg.size_tol_px / max(wpx, 1.0) + cfg.size_tol_px / max(lpx, 1.0)
+            L_named, W_named = CATEGORY_SIZES[category][0], CATEGORY_SIZES[category][1]
+            too_big = lpx * z / cam.fx > cfg.too_big_length_factor * L_named + cfg.too_big_length_margin_m
             if border:
                 # Cut by the image edge: only a clearly too-big blob says something (a reject).
-                det.vote = -1 if too_big and wpx * z / cam.fx > 1.6 * CATEGORY_SIZES[category][1] else 0
-            elif fill < 0.55:
+                wide = wpx * z / cam.fx > cfg.too_big_width_factor * W_named
+                det.vote = -1 if too_big and wide else 0
+            elif fill < cfg.min_fill:
                 det.vote = 0  # irregular: occluded or merged; look again
-            elif fits[category] < tol and fits[category] <= fits[best] + ACCEPT_MARGIN:
+            elif fits[category] < tol and fits[category] <= fits[best] + cfg.accept_margin:
                 det.vote = 1
-            elif fits[category] > tol or fits[best] < fits[category] - 0.15:
+            elif fits[category] > tol or fits[best] < fits[category] - cfg.reject_margin:
                 det.vote = -1
         out.append(det)
     return out
 
 def detect_front(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
-                 tilt: np.ndarray | None = None) -> list[Detection]:
+                 tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS) -> list[Detection]:
     """Named-colour blobs in the forward view, placed on the ground by ray-ground intersection."""
+    cfg = config
     cam = FRONT_CAMERA
-    mask = colour_masks(img, COLOURS[colour], sides=colour not in _GREYS)
+    mask = colour_masks(img, COLOURS[colour], sides=colour not in _GREYS, config=cfg)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     R = cam.R_body_cam if tilt is None else tilt @ cam.R_body_cam
     L, W, H = CATEGORY_SIZES[category] if category else (5.0, 2.5, 2.0)
@@ -237,7 +223,7 @@ def detect_front(img: np.ndarray, colour: str, category: str | None, altitude_m:
     out = []
     for _, _, st, cen in _components(mask):
         x, y, w, h, area = (int(s) for s in st)
-        if area < MIN_BLOB_PX:
+        if area < cfg.min_blob_px:
             continue
         u, vb = float(cen[0]), float(y + h - 0.5)  # the lowest row touches the ground
         d = R @ np.array([(u - cam.cx) / cam.fx, (vb - cam.cy) / cam.fy, 1.0])
@@ -246,22 +232,23 @@ def detect_front(img: np.ndarray, colour: str, category: str | None, altitude_m:
         t = altitude_m / d[2]
         fwd, right = float(t * d[0]), float(t * d[1])
         rng = float(t * np.linalg.norm(d))
-        if math.hypot(fwd, right) > FRONT_MAX_RANGE_M:
+        if math.hypot(fwd, right) > cfg.front_max_range_m:
             continue
         det = Detection("front", u, float(cen[1]), area, fwd, right, range_m=math.hypot(fwd, right))
         # Loose size check: apparent width in metres vs the footprint (between W and the diagonal).
         width_m = w * rng / cam.fx
         height_m = h * rng / cam.fy
-        slack = 2.0 * rng / cam.fx  # two pixels
+        slack = cfg.front_slack_px * rng / cam.fx
         plaus = 1.0
-        if width_m > 1.4 * diag + slack:
-            plaus *= max(0.05, (1.4 * diag + slack) / width_m) ** 2
-        if width_m + slack < 0.5 * W:
-            plaus *= 0.3
-        if height_m > 1.6 * (H + L) + slack:
-            plaus *= 0.2
+        max_width_m = cfg.front_max_width_factor * diag + slack
+        if width_m > max_width_m:
+            plaus *= max(cfg.front_min_plausibility, max_width_m / width_m) ** 2
+        if width_m + slack < cfg.front_min_width_factor * W:
+            plaus *= cfg.front_narrow_factor
+        if height_m > cfg.front_max_height_factor * (H + L) + slack:
+            plaus *= cfg.front_tall_factor
         if x <= 0 or x + w >= cam.width:
-            plaus = min(plaus, 0.8)
+            plaus = min(plaus, cfg.front_border_plausibility)
         det.plausibility = plaus
         out.append(det)
     return out
@@ -281,16 +268,18 @@ class Candidate:
     misses: int = 0
     down_seen: int = 0
     merged: bool = False  # folded into another candidate
+    config: BaselineConfig = field(default=_DEFAULTS, repr=False, compare=False)  # the votes it needs
 
     @property
     def status(self) -> str:
+        cfg = self.config
         if self.merged:
             return "rejected"
-        if self.misses >= MISS_STEPS:
+        if self.misses >= cfg.miss_steps:
             return "rejected"  # should be right below us but is not there: a false or lost track
-        if self.accept >= ACCEPT_VOTES and self.accept >= 2 * self.reject:
+        if self.accept >= cfg.accept_votes and self.accept >= cfg.accept_over_reject * self.reject:
             return "accepted"
-        if self.reject >= REJECT_VOTES and self.reject > self.accept:
+        if self.reject >= cfg.reject_votes and self.reject > self.accept:
             return "rejected"
         return "unverified"
 
@@ -321,9 +310,14 @@ class ColourBaselinePolicy:
 
     name = "baseline"
 
-    def __init__(self, spec: ActionSpec = DEFAULT_ACTION_SPEC) -> None:
+    def __init__(self, spec: ActionSpec = DEFAULT_ACTION_SPEC, config: BaselineConfig | None = None) -> None:
         self.spec = spec
+        self.config = BaselineConfig() if config is None else config
         self._s = _State()
+
+    def configs(self) -> dict[str, object]:
+        """This policy's tuning, by mission TOML component name (written to the flight log)."""
+        return {"baseline": self.config}
 
     def reset(self, instruction: str) -> None:
         colour, category = parse_target(instruction)
@@ -331,7 +325,7 @@ class ColourBaselinePolicy:
 
     # -- main ---------------------------------------------------------------------------------------
     def predict(self, obs: Observation) -> PolicyResult:
-        s = self._s
+        s, cfg = self._s, self.config
         if s.colour is None and s.category is None and s.last_step < 0:
             self.reset(obs.instruction)
         s.last_step = obs.step
@@ -339,12 +333,12 @@ class ColourBaselinePolicy:
         dets: list[Detection] = []
         masks = None
         if s.colour is not None:
-            tilt = estimated_tilt(obs)
-            down = detect_down(obs.down, s.colour, s.category, alt, tilt)
-            front = detect_front(obs.front, s.colour, s.category, alt, tilt)
+            tilt = estimated_tilt(obs, cfg)
+            down = detect_down(obs.down, s.colour, s.category, alt, tilt, cfg)
+            front = detect_front(obs.front, s.colour, s.category, alt, tilt, cfg)
             dets = down + front
-            masks = (colour_masks(obs.front, COLOURS[s.colour], s.colour not in _GREYS),
-                     colour_masks(obs.down, COLOURS[s.colour], False))
+            masks = (colour_masks(obs.front, COLOURS[s.colour], s.colour not in _GREYS, cfg),
+                     colour_masks(obs.down, COLOURS[s.colour], False, cfg))
         seen = self._update_candidates(obs, dets)
         info: dict[str, Any] = {"colour": s.colour, "category": s.category,
                                 "detections": [d.as_info() for d in sorted(dets, key=lambda d: -d.area_px)[:6]]}
@@ -360,20 +354,20 @@ class ColourBaselinePolicy:
             confidence = float(cand.score)
             grounded = goal in seen or (obs.step - cand.last_seen) <= 1
             if status == "accepted":
-                alt_des = FINAL_ALT_M if dist < DESCENT_RADIUS_M else CRUISE_ALT_M
+                alt_des = cfg.final_alt_m if dist < cfg.descent_radius_m else cfg.cruise_alt_m
                 down_now = [d for d in dets if d.view == "down" and d.vote >= 0 and
                             math.hypot(*(np.subtract(_to_world(obs, d.fwd_m, d.right_m),
-                                                     (cand.north, cand.east)))) < 5.0]
+                                                     (cand.north, cand.east)))) < cfg.down_match_m]
                 if down_now:
                     # Use the freshest nadir measurement for the final centring.
                     d = min(down_now, key=lambda d: d.range_m)
                     fwd, right, dist = d.fwd_m, d.right_m, d.range_m
-                    if dist <= STOP_RADIUS_M and alt <= STOP_MAX_ALT_M:
-                        stop = 0.95
-                wp = self._steer(obs, fwd, right, alt_des, slow_radius=SLOW_RADIUS_M)
+                    if dist <= cfg.stop_radius_m and alt <= cfg.stop_max_alt_m:
+                        stop = cfg.stop_prob
+                wp = self._steer(obs, fwd, right, alt_des, slow_radius=cfg.slow_radius_m)
                 mode = "land" if stop > 0.5 else "approach"
             else:
-                wp = self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=8.0)
+                wp = self._steer(obs, fwd, right, cfg.cruise_alt_m, slow_radius=cfg.inspect_slow_radius_m)
                 mode = "inspect"
             info.update(mode=mode, goal_ne=[round(cand.north, 1), round(cand.east, 1)],
                         goal_offset_m=[round(fwd, 2), round(right, 2)], goal_status=status,
@@ -395,12 +389,12 @@ class ColourBaselinePolicy:
         s = self._s
         if s.colour is None:
             return []
-        return (detect_down(obs.down, s.colour, s.category, obs.altitude_m)
-                + detect_front(obs.front, s.colour, s.category, obs.altitude_m))
+        return (detect_down(obs.down, s.colour, s.category, obs.altitude_m, config=self.config)
+                + detect_front(obs.front, s.colour, s.category, obs.altitude_m, config=self.config))
 
     # -- candidates ---------------------------------------------------------------------------------
     def _update_candidates(self, obs: Observation, dets: list[Detection]) -> set[int]:
-        s = self._s
+        s, cfg = self._s, self.config
         seen: set[int] = set()
         pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
         speed = float(np.hypot(obs.velocity_ned[0], obs.velocity_ned[1]))
@@ -413,37 +407,42 @@ class ColourBaselinePolicy:
                     if c.merged:
                         continue
                     dd = math.hypot(c.north - n, c.east - e)
-                    if dd < DOWN_GATE_M and dd < best_cost:
+                    if dd < cfg.down_gate_m and dd < best_cost:
                         best, best_cost = i, dd
             else:
                 # Front fixes: the bearing is good, the range (ray-ground intersection) is not.
                 b = math.atan2(e - pe, n - pn)
                 r = max(d.range_m, 1.0)
-                gate_b = max(math.radians(2.5), math.atan2(6.0, r))
+                gate_b = max(math.radians(cfg.front_gate_min_deg), math.atan2(cfg.front_gate_lateral_m, r))
+                range_gate = cfg.front_range_gate
                 for i, c in enumerate(s.candidates):
                     if c.merged:
                         continue
                     rc = max(math.hypot(c.north - pn, c.east - pe), 1.0)
                     db = abs(_wrap(math.atan2(c.east - pe, c.north - pn) - b))
-                    gb = max(gate_b, math.atan2(6.0, rc))
+                    gb = max(gate_b, math.atan2(cfg.front_gate_lateral_m, rc))
                     lr = abs(math.log(r / rc))
-                    if db < gb and lr < FRONT_RANGE_GATE:
-                        cost = db / gb + lr / FRONT_RANGE_GATE
+                    if db < gb and lr < range_gate:
+                        cost = db / gb + lr / range_gate
                         if cost < best_cost:
                             best, best_cost = i, cost
-            sigma = 1.5 if d.view == "down" else 2.0 + 0.15 * d.range_m
+            if d.view == "down":
+                sigma = cfg.down_sigma_m
+            else:
+                sigma = cfg.front_sigma_m + cfg.front_sigma_per_m * d.range_m
             if best is None:
                 score = 0.5 * d.plausibility if d.view == "front" else 0.6
-                s.candidates.append(Candidate(n, e, sigma, obs.step, obs.step, score))
+                s.candidates.append(Candidate(n, e, sigma, obs.step, obs.step, score, config=cfg))
                 best = len(s.candidates) - 1
             c = s.candidates[best]
             if d.view == "down":
-                if speed > VOTE_MAX_SPEED_M_S:
+                if speed > cfg.vote_max_speed_m_s:
                     d.vote = 0  # leaning (and blurring) while fast: measure again when slow
                 if c.down_seen == 0:
                     c.north, c.east, c.sigma = n, e, sigma
                 else:
-                    c.north, c.east = 0.6 * c.north + 0.4 * n, 0.6 * c.east + 0.4 * e
+                    w = cfg.down_fix_weight
+                    c.north, c.east = (1.0 - w) * c.north + w * n, (1.0 - w) * c.east + w * e
                 c.down_seen += 1
                 c.misses = 0
                 if d.vote > 0:
@@ -464,7 +463,7 @@ class ColourBaselinePolicy:
             c.last_seen = obs.step
             seen.add(best)
         # Candidates that should be in the down view now but are not: count a miss.
-        half = max(float(obs.altitude_m) - 3.0, 1.0) * 0.6  # inner 60 % of the nadir footprint
+        half = max(float(obs.altitude_m) - 3.0, 1.0) * cfg.miss_footprint_fraction  # inner nadir footprint
         for i, c in enumerate(s.candidates):
             if i in seen or c.status == "rejected":
                 continue
@@ -478,7 +477,7 @@ class ColourBaselinePolicy:
         s = self._s
         k = s.candidates[keep]
         for i, c in enumerate(s.candidates):
-            if i == keep or c.merged or math.hypot(c.north - n, c.east - e) > DOWN_GATE_M:
+            if i == keep or c.merged or math.hypot(c.north - n, c.east - e) > self.config.down_gate_m:
                 continue
             if c.status == "rejected" and c.down_seen == 0:
                 c.merged = True
@@ -490,24 +489,24 @@ class ColourBaselinePolicy:
             c.merged = True
 
     def _choose(self, obs: Observation) -> int | None:
-        s = self._s
+        s, cfg = self._s, self.config
         best, best_cost = None, math.inf
         pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
         for i, c in enumerate(s.candidates):
             st = c.status
             if st == "rejected":
                 continue
-            if obs.step - c.last_seen > 60 and st != "accepted":
+            if obs.step - c.last_seen > cfg.stale_steps and st != "accepted":
                 continue  # stale, probably a one-off false positive
             dist = math.hypot(c.north - pn, c.east - pe)
             penalty = self._hint_penalty(obs, c.north, c.east)
-            if penalty > HINT_MAX_PENALTY_M and st != "accepted" and not s.plan_kind.endswith("again"):
+            if penalty > cfg.hint_max_penalty_m and st != "accepted" and not s.plan_kind.endswith("again"):
                 continue  # outside the hinted area: look there only once the hint is exhausted
             cost = (dist + penalty) / max(c.score, 0.05)
             if st == "accepted":
-                cost *= 0.1
+                cost *= cfg.accepted_cost_factor
             if i == s.tracking:
-                cost *= 0.7  # hysteresis: do not flip between two candidates
+                cost *= cfg.tracking_cost_factor  # hysteresis: do not flip between two candidates
             if cost < best_cost:
                 best, best_cost = i, cost
         s.tracking = best
@@ -515,85 +514,95 @@ class ColourBaselinePolicy:
 
     def _hint_penalty(self, obs: Observation, north: float, east: float) -> float:
         """Extra cost (m) of a candidate that disagrees with the direction hint: visit it later."""
-        s = self._s
+        s, cfg = self._s, self.config
         pr = obs.prior
         if pr is not None and pr.distance_m is not None:
             b = obs.yaw_rad + pr.eta_rad
             cn = float(obs.position_ned[0]) + pr.distance_m * math.cos(b)
             ce = float(obs.position_ned[1]) + pr.distance_m * math.sin(b)
-            return 2.0 * max(0.0, math.hypot(north - cn, east - ce) - 100.0)
+            outside_m = math.hypot(north - cn, east - ce) - cfg.hint_area_radius_m
+            return cfg.hint_penalty_per_m * max(0.0, outside_m)
         bearing = s.compass
         if pr is not None and pr.distance_m is None:
             bearing = obs.yaw_rad + pr.eta_rad
         if bearing is not None:
             off = abs(_wrap(math.atan2(east, north) - bearing))  # as seen from the start
-            return 4.0 * max(0.0, math.degrees(off) - 30.0)
+            return cfg.hint_penalty_per_deg * max(0.0, math.degrees(off) - cfg.hint_sector_half_deg)
         return 0.0
 
     # -- flying -------------------------------------------------------------------------------------
     def _steer(self, obs: Observation, fwd: float, right: float, alt_des: float,
-               slow_radius: float = SLOW_RADIUS_M, speed: float = CRUISE_SPEED_M) -> Waypoint:
-        """Waypoint toward a body-frame ground point: turn toward it, never overshoot, hold alt_des."""
-        spec = self.spec
+               slow_radius: float | None = None, speed: float | None = None) -> Waypoint:
+        """Waypoint toward a body-frame ground point: turn toward it, never overshoot, hold alt_des
+        (slow_radius default: the config's slow_radius_m; speed: its cruise_step_m)."""
+        spec, cfg = self.spec, self.config
+        if slow_radius is None:
+            slow_radius = cfg.slow_radius_m
+        if speed is None:
+            speed = cfg.cruise_step_m
         alt = float(obs.altitude_m)
         dist = math.hypot(fwd, right)
         dz = min(max(alt - alt_des, spec.dz_min), spec.dz_max)
-        if dist < 0.75:
+        if dist < cfg.arrive_radius_m:
             return Waypoint(0.0, dz, 0.0)
         err = math.atan2(right, fwd)
-        if dist < 2.0 and abs(err) > math.radians(100):
+        if dist < cfg.backup_radius_m and abs(err) > math.radians(cfg.backup_angle_deg):
             # Just behind: back up a little rather than turn around on the spot.
             return Waypoint(max(spec.dx_min, -dist * math.cos(math.pi - abs(err))), dz, 0.0)
         dyaw = min(max(err, -spec.dyaw_max), spec.dyaw_max)
         residual = err - dyaw / 2
-        if abs(residual) > MAX_TURN_WHILE_MOVING:
+        if abs(residual) > cfg.max_turn_while_moving_rad:
             chord = 0.0
         else:
-            frac = max(0.2, min(1.0, dist / slow_radius))
+            frac = max(cfg.min_speed_fraction, min(1.0, dist / slow_radius))
             # Brake gently (a hard stop pitches the vehicle and throws the nadir view off target).
-            v_brake = math.sqrt(2.0 * BRAKE_M_S2 * max(dist - 0.5, 0.0))
+            v_brake = math.sqrt(2.0 * cfg.brake_m_s2 * max(dist - cfg.brake_margin_m, 0.0))
             chord = max(0.0, min(speed * frac, v_brake, dist * math.cos(residual)))
-            if alt < alt_des - 8.0:
-                chord = min(chord, 1.0)  # climb first
+            if alt < alt_des - cfg.climb_first_below_m:
+                chord = min(chord, cfg.climb_first_step_m)  # climb first
         dx, dz, dyaw = spec.clip(chord / _sinc(dyaw / 2), dz, dyaw)
         return Waypoint(dx, dz, dyaw)
 
     def _smooth(self, wp: Waypoint) -> Waypoint:
         """Limit the change of forward speed between steps (smooth attitude, steady cameras)."""
         last = self._s.last_dx
-        dx = min(max(wp.dx, last - BRAKE_M_S2 * self.spec.period_s), last + ACCEL_M_S2 * self.spec.period_s)
+        cfg = self.config
+        period = self.spec.period_s
+        dx = min(max(wp.dx, last - cfg.brake_m_s2 * period), last + cfg.accel_m_s2 * period)
         self._s.last_dx = dx
         return Waypoint(dx, wp.dz, wp.dyaw)
 
     def _search(self, obs: Observation) -> tuple[Waypoint, str]:
-        s = self._s
+        s, cfg = self._s, self.config
         pn, pe = float(obs.position_ned[0]), float(obs.position_ned[1])
         if not s.plan:
             s.plan, s.plan_kind = self._make_plan(obs)
         # Scan on the spot first when there is no hint (the front camera sees ~200 m around).
-        if s.plan_kind == "square" and s.scan_steps < 8 and obs.prior is None:
+        if s.plan_kind == "square" and s.scan_steps < cfg.scan_steps and obs.prior is None:
             s.scan_steps += 1
-            dz = min(max(float(obs.altitude_m) - CRUISE_ALT_M, self.spec.dz_min), self.spec.dz_max)
+            dz = min(max(float(obs.altitude_m) - cfg.cruise_alt_m, self.spec.dz_min), self.spec.dz_max)
             return Waypoint(0.0, dz, self.spec.dyaw_max), "scan"
         if obs.prior is not None and obs.prior.distance_m is not None and s.plan_kind != "prior-square":
             # Fly toward the rough target until close, then switch to a square around it.
-            if obs.prior.distance_m > WAYPOINT_REACHED_M:
+            if obs.prior.distance_m > cfg.waypoint_reached_m:
                 fwd = obs.prior.distance_m * math.cos(obs.prior.eta_rad)
                 right = obs.prior.distance_m * math.sin(obs.prior.eta_rad)
-                return self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=1.0), "search-prior"
-            s.plan = expanding_square((pn, pe), 60.0, 10)
+                wp = self._steer(obs, fwd, right, cfg.cruise_alt_m, slow_radius=cfg.search_slow_radius_m)
+                return wp, "search-prior"
+            s.plan = expanding_square((pn, pe), cfg.prior_square_lane_m, cfg.prior_square_legs)
             s.plan_kind = "prior-square"
         if obs.prior is not None and obs.prior.distance_m is None and s.plan_kind == "square":
             # Bearing-only prior from the mission spec: same as a compass word.
             s.compass = _wrap(obs.yaw_rad + obs.prior.eta_rad)
             s.plan, s.plan_kind = self._make_plan(obs)
-        while s.plan and math.hypot(s.plan[0][0] - pn, s.plan[0][1] - pe) < WAYPOINT_REACHED_M:
+        while s.plan and math.hypot(s.plan[0][0] - pn, s.plan[0][1] - pe) < cfg.waypoint_reached_m:
             s.plan.pop(0)
         if not s.plan:
-            s.plan = expanding_square((pn, pe), SEARCH_LANE_M, 12)
+            s.plan = expanding_square((pn, pe), cfg.search_square_lane_m, cfg.search_square_legs)
             s.plan_kind = "square-again"
         fwd, right = _to_body(obs, *s.plan[0])
-        return self._steer(obs, fwd, right, CRUISE_ALT_M, slow_radius=1.0), f"search-{s.plan_kind}"
+        wp = self._steer(obs, fwd, right, cfg.cruise_alt_m, slow_radius=cfg.search_slow_radius_m)
+        return wp, f"search-{s.plan_kind}"
 
     def _make_plan(self, obs: Observation) -> tuple[list[tuple[float, float]], str]:
         s = self._s
@@ -608,4 +617,5 @@ class ColourBaselinePolicy:
             for along, side in ((420.0, 0.0), (380.0, 120.0), (120.0, 60.0), (120.0, -60.0), (380.0, -120.0)):
                 pts.append((pn + along * u[0] + side * v[0], pe + along * u[1] + side * v[1]))
             return pts, "compass"
-        return expanding_square((pn, pe), SEARCH_LANE_M, 12), "square"
+        cfg = self.config
+        return expanding_square((pn, pe), cfg.search_square_lane_m, cfg.search_square_legs), "square"

@@ -5,7 +5,7 @@ taken for the red truck): its features do not bind size to the category word. Th
 (flightapp/policies/baseline/policy.py) measures each blob in the nadir view in metres and rejects the wrong
 footprint. The colour check runs that perception on every observation the policy sees and keeps its
 candidate map; when the policy asks to stop, the runner lands only if the check has confirmed the
-named object within CONFIRM_RADIUS_M of the vehicle, and otherwise flies on (the policy is asked
+named object within confirm_radius_m of the vehicle, and otherwise flies on (the policy is asked
 again, and during a search the lead it was following is dropped once it has hovered there long
 enough). The learned check decides the same question with a trained network (flightapp/policies/landing/verifier.py)
 instead of hand-written rules. A check vetoes; the learned one can also say where it has confirmed the
@@ -25,7 +25,10 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from flightapp.common.paths import CHECKPOINT_DIR
+from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.baseline.policy import ColourBaselinePolicy, accepted_goal
+from flightapp.policies.landing.config import LandingCheckConfig
+from flightapp.policies.overrides import ConfigTables, check_components, configured
 from flightapp.policies.protocol import Observation
 
 if TYPE_CHECKING:  # the verifier needs torch; the colour check and the baseline do not
@@ -33,7 +36,6 @@ if TYPE_CHECKING:  # the verifier needs torch; the colour check and the baseline
 
 LANDING_CHECKS = ("colour", "learned", "none")
 DEFAULT_VERIFIER = str(CHECKPOINT_DIR / "verifier")
-CONFIRM_RADIUS_M = 8.0  # a stop this far from the confirmed object is refused (success is within 20 m)
 
 
 class LandingCheck(Protocol):
@@ -41,6 +43,7 @@ class LandingCheck(Protocol):
     # Whether the runner may move the policy's prior after refused stops: to confirmed_spot(), or while
     # there is none, to where the policy also sees the target away from the refused spots.
     redirects: bool
+    config: LandingCheckConfig
 
     def reset(self, instruction: str) -> str | None:
         """Start a mission; a line for the flight log if the check will not judge this instruction."""
@@ -72,9 +75,15 @@ class ColourLandingCheck:
     # this check leaves where to fly to the policy, so its rows stay as they were measured
     redirects = False
 
-    def __init__(self) -> None:
-        self._baseline = ColourBaselinePolicy()
+    def __init__(self, config: LandingCheckConfig | None = None,
+                 baseline: BaselineConfig | None = None) -> None:
+        self.config = LandingCheckConfig() if config is None else config
+        self._baseline = ColourBaselinePolicy(config=baseline)
         self._confirmed: tuple[float, float] | None = None
+
+    def configs(self) -> dict[str, object]:
+        """This check's tuning, by mission TOML component name (written to the flight log)."""
+        return {"landing": self.config, **self._baseline.configs()}
 
     def reset(self, instruction: str) -> str | None:
         self._baseline.reset(instruction)
@@ -88,13 +97,13 @@ class ColourLandingCheck:
         self._confirmed = accepted_goal(self._baseline.predict(replace(obs, prior=None)).info)
 
     def confirms(self, north_m: float, east_m: float) -> bool:
-        return is_confirmed_at(self._confirmed, north_m, east_m)
+        return is_confirmed_at(self._confirmed, north_m, east_m, self.config.confirm_radius_m)
 
     def explain(self, north_m: float, east_m: float) -> str:
         if self._confirmed is None:
             return "no object of the named colour and size confirmed yet"
         d = math.hypot(self._confirmed[0] - north_m, self._confirmed[1] - east_m)
-        return f"the confirmed one is {d:.0f} m away (within {CONFIRM_RADIUS_M:.0f} m lands)"
+        return f"the confirmed one is {d:.0f} m away (within {self.config.confirm_radius_m:.0f} m lands)"
 
     def confirmed_spot(self) -> tuple[float, float] | None:
         return None  # not redirects
@@ -102,29 +111,27 @@ class ColourLandingCheck:
 
 class LearnedLandingCheck:
     """The learned verifier (flightapp/policies/landing/verifier.py) on every down view from a nearly level vehicle: a stop
-    lands where the views taken within VIEW_RADIUS_M of it, their reads averaged, show an object of the
+    lands where the views taken within view_radius_m of it, their reads averaged, show an object of the
     named colour and category. A word the verifier never learnt is judged by its attribute head (the read
     colour and size against the colour and size lexicons); an instruction naming a word it can judge
     neither way is not judged: every stop lands, as with no check."""
 
     name = "learned"
     redirects = True
-    VIEW_RADIUS_M = 4.0  # views taken this near the stop point speak for it
-    ALTITUDE_RANGE_M = (6.0, 30.0)  # as it was taught (flightapp/training/verifier_train.py)
-    MAX_SPEED_M_S = 6.0  # the airframe leans ~1 deg per m/s (taught up to 4 deg; a few more move the view ~1 m)
-    # One view that matches is not yet a place to send the policy to; views of one fly-over lie ~5 m apart
-    # (5 m/s, one a second), so its neighbours are sought wider than VIEW_RADIUS_M.
-    SPOT_MIN_VIEWS = 2
-    SPOT_RADIUS_M = 8.0
 
-    def __init__(self, path: str | None = None) -> None:
-        from flightapp.policies.landing.verifier import DEFAULT_THRESHOLD, load_verifier
+    def __init__(self, path: str | None = None, config: LandingCheckConfig | None = None) -> None:
+        from flightapp.policies.landing.verifier import load_verifier
 
+        self.config = LandingCheckConfig() if config is None else config
         self._model = load_verifier(path or DEFAULT_VERIFIER)
-        self._threshold = DEFAULT_THRESHOLD
+        self._threshold = self.config.verifier_threshold
         self._words: tuple[str, str] = ("", "")
         self._judged = True
         self._records: list[tuple[float, float, Reading]] = []  # (north, east) of each view, what it read
+
+    def configs(self) -> dict[str, object]:
+        """This check's tuning, by mission TOML component name (written to the flight log)."""
+        return {"landing": self.config}
 
     def reset(self, instruction: str) -> str | None:
         from flightapp.policies.landing.verifier import judges_words
@@ -143,9 +150,10 @@ class LearnedLandingCheck:
     def observe(self, obs: Observation) -> None:
         from flightapp.policies.landing.verifier import read_views
 
-        lo, hi = self.ALTITUDE_RANGE_M
+        cfg = self.config
+        lo, hi = cfg.min_altitude_m, cfg.max_altitude_m
         speed = math.hypot(float(obs.velocity_ned[0]), float(obs.velocity_ned[1]))
-        if not (self._judged and lo <= obs.altitude_m <= hi and speed <= self.MAX_SPEED_M_S):
+        if not (self._judged and lo <= obs.altitude_m <= hi and speed <= cfg.max_speed_m_s):
             return
         r = read_views(self._model, obs.down[None], np.array([obs.altitude_m]), *self._words)[0]
         self._records.append((float(obs.position_ned[0]), float(obs.position_ned[1]), r))
@@ -164,23 +172,25 @@ class LearnedLandingCheck:
 
     def explain(self, north_m: float, east_m: float) -> str:
         near = self._near(north_m, east_m)
+        cfg = self.config
         if not near:
-            lo, hi = self.ALTITUDE_RANGE_M
-            return (f"no down view within {self.VIEW_RADIUS_M:.0f} m read from {lo:.0f}-{hi:.0f} m up "
-                    f"at <= {self.MAX_SPEED_M_S:.0f} m/s")
+            lo, hi = cfg.min_altitude_m, cfg.max_altitude_m
+            return (f"no down view within {cfg.view_radius_m:.0f} m read from {lo:.0f}-{hi:.0f} m up "
+                    f"at <= {cfg.max_speed_m_s:.0f} m/s")
         v = self._mean_verdict(near)
         words = [("an object", v.something), (self._words[1], v.category), (self._words[0], v.colour)]
         read = ", ".join(f"{w} {p:.2f}" for w, p in words if p is not None)
-        return f"{len(near)} views within {self.VIEW_RADIUS_M:.0f} m read {read}; bar {self._threshold:.2f}"
+        return f"{len(near)} views within {cfg.view_radius_m:.0f} m read {read}; bar {self._threshold:.2f}"
 
     def _near(self, north_m: float, east_m: float) -> list[int]:
-        """The records of the views taken within VIEW_RADIUS_M of this ground point."""
+        """The records of the views taken within view_radius_m of this ground point."""
+        radius = self.config.view_radius_m
         return [j for j, (n, e, _) in enumerate(self._records)
-                if math.hypot(n - north_m, e - east_m) <= self.VIEW_RADIUS_M]
+                if math.hypot(n - north_m, e - east_m) <= radius]
 
     def confirmed_spot(self) -> tuple[float, float] | None:
         """Of the views that match on their own, the ground point of the one whose neighbours (within
-        SPOT_RADIUS_M, SPOT_MIN_VIEWS at least) match most surely: their least probable judged word is
+        spot_radius_m, spot_min_views at least) match most surely: their least probable judged word is
         highest there."""
         from flightapp.policies.landing.verifier import judge
 
@@ -191,8 +201,8 @@ class LearnedLandingCheck:
         for n, e, r in self._records:
             if not judge(self._model.config, r, *self._words).matches(self._threshold):
                 continue
-            near = np.flatnonzero(np.hypot(points[:, 0] - n, points[:, 1] - e) <= self.SPOT_RADIUS_M)
-            if len(near) < self.SPOT_MIN_VIEWS:
+            near = np.flatnonzero(np.hypot(points[:, 0] - n, points[:, 1] - e) <= self.config.spot_radius_m)
+            if len(near) < self.config.spot_min_views:
                 continue
             mean = self._mean_verdict(near.tolist())
             p = min(q for q in (mean.something, mean.category, mean.colour) if q is not None)
@@ -201,19 +211,24 @@ class LearnedLandingCheck:
         return best
 
 
-def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float) -> bool:
-    """Whether a confirmed object (north, east; None: none yet) lies within CONFIRM_RADIUS_M of this point."""
+def is_confirmed_at(confirmed: tuple[float, float] | None, north_m: float, east_m: float,
+                    radius_m: float) -> bool:
+    """Whether a confirmed object (north, east; None: none yet) lies within radius_m (a
+    LandingCheckConfig's confirm_radius_m) of this point."""
     if confirmed is None:
         return False
-    return math.hypot(confirmed[0] - north_m, confirmed[1] - east_m) <= CONFIRM_RADIUS_M
+    return math.hypot(confirmed[0] - north_m, confirmed[1] - east_m) <= radius_m
 
 
-def make_landing_check(name: str) -> LandingCheck | None:
-    """A landing check by name ("none": the policy's stop lands as it is)."""
+def make_landing_check(name: str, config_overrides: ConfigTables | None = None) -> LandingCheck | None:
+    """A landing check by name ("none": the policy's stop lands as it is), its tuning overridden by the
+    mission's ``[config.landing]`` (and the colour check's baseline by ``[config.baseline]``)."""
+    check_components(config_overrides)
+    config = configured(LandingCheckConfig(), config_overrides, "landing")
     if name == "colour":
-        return ColourLandingCheck()
+        return ColourLandingCheck(config, configured(BaselineConfig(), config_overrides, "baseline"))
     if name == "learned":
-        return LearnedLandingCheck()
+        return LearnedLandingCheck(config=config)
     if name == "none":
         return None
     raise ValueError(f"unknown landing check {name!r} (choose from {', '.join(LANDING_CHECKS)})")

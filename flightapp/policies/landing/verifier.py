@@ -34,10 +34,6 @@ from flightapp.common.camera_model import DOWN_CAMERA
 
 GROUND_M_PER_PX = 0.25  # metric view resolution: a car is ~18 px long, a bus ~48
 VIEW_PX = 128  # 32 m of ground about the nadir: FreqNav stops a median 5-6 m from an object's centre
-# A named word is refused below this probability (bus and container stay ~0.5 each). 0.3, not 0.2: with
-# the runner sending FreqNav to what the check confirmed, the wrong landings 0.2 let through (0.20-0.28)
-# are refused at a cost of no right one (docs/experiments.md, session 35).
-DEFAULT_THRESHOLD = 0.3
 ATTRIBUTES = ("red", "green", "blue", "log length", "log width", "log height")  # rgb in 0..1, sizes in m
 # The attribute head's spread on held-out objects: ~20 RGB units on an orange object, 0.2-0.3 in log length
 # (flightapp/training/verifier_train.py attribute_report). 0.2 in log size, not 0.3: a boat's views then pass

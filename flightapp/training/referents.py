@@ -48,8 +48,7 @@ def pair_cells_grid(front: np.ndarray, down: np.ndarray, objects: tuple[WorldObj
     return np.concatenate(out)
 
 
-# The seen split's categories: the category head's classes. The held-out ones (boat, bicycle) get no
-# class, so their cells teach only "none of these six", never their own word.
+# The category head's classes (FreqNavConfig.category_classes): the seen split's categories.
 CATEGORY_CLASSES: tuple[str, ...] = SPLITS["seen"]["categories"]
 _CLASS_BITS = np.array([sum(1 << _PAIR_BIT[(c, k)] for c in COLOUR_NAMES) for k in CATEGORY_CLASSES], np.uint64)
 
