@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from flightapp.lexicon.sizes import SIZES_M
 from flightapp.policies.baseline.policy import (
     ColourBaselinePolicy,
     colour_masks,
@@ -70,7 +71,9 @@ def test_red_car_is_not_accepted_as_truck() -> None:
         dets = detect_down(down, "red", "truck", alt)
         assert dets, "the red blob itself is seen"
         assert all(d.vote < 0 for d in dets)
-        assert dets[0].best_category == "car"
+        # what fits best is some car-sized kind of the size lexicon (a taxi fits as well as a car)
+        best = SIZES_M[dets[0].best_category]
+        assert abs(math.log(best[0] / 4.5)) + abs(math.log(best[1] / 1.8)) < 0.15
         # ... while for "red car" the very same blob is accepted.
         assert any(d.vote > 0 for d in detect_down(down, "red", "car", alt))
 
@@ -80,7 +83,7 @@ def test_blue_truck_is_rejected_for_red_truck() -> None:
     rig = CameraRig(_world_with(blue))
     front, down = rig.render(np.array([100.0, 0.0, -25.0]), euler_to_quat(0.0, 0.0, 0.0))
     assert detect_down(down, "red", "truck", 25.0) == []
-    assert not colour_masks(down, COLOURS["red"], sides=True).any()
+    assert not colour_masks(down, "red", sides=True).any()
     assert any(d.vote > 0 for d in detect_down(down, "blue", "truck", 25.0))
 
 

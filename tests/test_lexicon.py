@@ -78,3 +78,27 @@ def test_the_lexicon_adds_its_projection_to_every_instruction_token_and_starts_a
 def test_the_lexicon_is_refused_for_a_pretrained_backbone() -> None:
     with pytest.raises(ValueError, match="colour_lexicon"):
         tiny(backbone="qwen2.5-vl", colour_lexicon=True)
+
+
+def test_a_colour_matches_in_light_and_shade_and_not_another_hue() -> None:
+    from flightapp.lexicon.colours import colour_mask
+
+    kw = dict(hue_tol_deg=20.0, saturation_ratio=0.5, min_value=0.15, grey_saturation=0.15, grey_value_tol=0.12)
+    # a red roof as a camera might see it (not CSS red), lit and in shade, a blue one, grey ground
+    pixels = np.array([[(200, 30, 35), (110, 16, 19), (30, 70, 200), (128, 128, 124)]], np.uint8)
+    assert colour_mask(pixels, "red", lit_value_ratio=None, **kw)[0].tolist() == [255, 255, 0, 0]
+    # counting lit faces only, the shaded side drops out
+    assert colour_mask(pixels, "red", lit_value_ratio=0.6, **kw)[0].tolist() == [255, 0, 0, 0]
+    assert colour_mask(pixels, "blue", lit_value_ratio=None, **kw)[0].tolist() == [0, 0, 255, 0]
+    # a grey has no hue: it matches unsaturated pixels of about its brightness (CSS gray is 128)
+    assert colour_mask(pixels, "gray", lit_value_ratio=None, **kw)[0].tolist() == [0, 0, 0, 255]
+    assert not colour_mask(pixels, "white", lit_value_ratio=None, **kw).any()
+
+
+def test_target_words_come_from_the_lexicons() -> None:
+    from flightapp.lexicon.target import target_words
+
+    assert target_words("Land on the RED trucks!") == ("red", "truck")
+    assert target_words("touch down on the red lorry") == ("red", "lorry")
+    assert target_words("fly north-east and land on the tan tent") == ("tan", "tent")
+    assert target_words("aterriza en el camión rojo") == (None, None)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 
+import cv2
 import numpy as np
 from matplotlib.colors import CSS4_COLORS, to_rgb
 
@@ -76,3 +77,27 @@ def rename_colour(instruction: str, names: Mapping[str, tuple[str, ...]], rng: n
     if not choices:
         return None
     return re.sub(rf"\b{word}\b", choices[int(rng.integers(len(choices)))], instruction, count=1)
+
+
+def colour_mask(img: np.ndarray, name: str, *, hue_tol_deg: float, saturation_ratio: float, min_value: float,
+                lit_value_ratio: float | None, grey_saturation: float, grey_value_tol: float) -> np.ndarray:
+    """uint8 mask (255 = match) of the pixels of an RGB image that look like the lexicon colour `name`.
+
+    Light and shade scale a surface's brightness and keep its hue and saturation, so a chromatic
+    colour matches on hue (within ``hue_tol_deg``), saturation (at least ``saturation_ratio`` of the
+    named colour's) and a floor on brightness below which hue is noise; with ``lit_value_ratio`` only
+    faces lit to at least that share of the named colour's brightness match (a top view's roofs, not
+    their shaded sides). A grey (white, silver, black: saturation below ``grey_saturation``) has no
+    hue: it matches unsaturated pixels within ``grey_value_tol`` of its brightness."""
+    h_c, s_c, v_c = (float(x) for x in cv2.cvtColor(np.asarray(LEXICON_RGB[name], np.float32).reshape(1, 1, 3),
+                                                    cv2.COLOR_RGB2HSV)[0, 0])
+    hsv = cv2.cvtColor(np.asarray(img, np.float32) / 255.0, cv2.COLOR_RGB2HSV)
+    h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    if s_c < grey_saturation:
+        m = (s < grey_saturation) & (np.abs(v - v_c) <= grey_value_tol)
+    else:
+        dh = np.abs((h - h_c + 180.0) % 360.0 - 180.0)
+        m = (dh <= hue_tol_deg) & (s >= saturation_ratio * s_c) & (v >= min_value)
+        if lit_value_ratio is not None:
+            m &= v >= lit_value_ratio * v_c
+    return m.astype(np.uint8) * 255

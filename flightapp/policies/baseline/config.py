@@ -72,24 +72,21 @@ class BaselineConfig:
     scan_steps: int = 8
 
     # -- colour segmentation ----------------------------------------------------------------------------
-    #: A pixel p is the colour c lit when the brightness factor k = <p, c> / <c, c> exceeds this ...
-    lit_gain_min: float = 0.88
-    #: ... and is below this.
-    lit_gain_max: float = 1.08
-    #: ... or, on a shaded side face (front view, chromatic colours), when k is at least this (and at
-    #: most lit_gain_min).
-    shade_gain_min: float = 0.45
-    #: The residual |p - k c| of a lit pixel must be below this (RGB levels) plus resid_fraction |c| ...
-    lit_resid_levels: float = 5.0
-    #: ... of a shaded pixel below this plus resid_fraction k |c|.
-    shade_resid_levels: float = 3.0
-    #: The residual's allowance that grows with the colour's brightness.
-    resid_fraction: float = 0.03
-    #: A colour whose channels spread less than this (RGB levels) is achromatic (white, black, silver):
-    #: hue says nothing, so ...
-    achromatic_spread: float = 40.0
-    #: ... each channel of a pixel must be within this (RGB levels) of the colour's.
-    achromatic_tol: float = 6.0
+    #: The named colour is its RGB in the general colour lexicon (CSS names, flightapp/lexicon); a pixel
+    #: of a chromatic colour matches when its hue is within this (deg) of the colour's ...
+    hue_tol_deg: float = 20.0
+    #: ... its saturation at least this share of the colour's ...
+    saturation_ratio: float = 0.5
+    #: ... and its brightness (HSV value, 0-1) at least this: darker, hue is noise.
+    min_value: float = 0.15
+    #: Where only lit faces count (the down view's roofs, not their shaded sides), a pixel's brightness
+    #: must be at least this share of the colour's.
+    lit_value_ratio: float = 0.6
+    #: A colour less saturated than this is a grey (white, silver, black): it matches pixels less
+    #: saturated than this ...
+    grey_saturation: float = 0.15
+    #: ... whose brightness (0-1) is within this of the colour's.
+    grey_value_tol: float = 0.12
     #: Blobs smaller than this (pixels) are ignored.
     min_blob_px: int = 3
     #: Added to a blob's minimum-area rectangle of pixel centres to get its extent (pixels).
@@ -107,6 +104,10 @@ class BaselineConfig:
     accept_margin: float = 0.03
     #: A blob is rejected when another category fits better by more than this (log size).
     reject_margin: float = 0.15
+    #: Kinds of the size lexicon whose footprint differs from the named one's by less than this (log
+    #: length plus log width) cannot be told from it by size (a lorry, a grader for a truck): they do
+    #: not compete with it.
+    distinct_kind_margin: float = 0.15
     #: A blob cut by the image border is rejected only when longer than this times the category's
     #: length ...
     too_big_length_factor: float = 1.25

@@ -6,20 +6,19 @@ touches the simulator's world or scenario.
 
 Method
 ------
-1. **Parse the instruction** into a colour word and a category word (``sim.scenario.parse_target``;
-   synonyms such as "lorry" and plurals are handled there), and an optional compass direction
-   ("fly north-east and land on ...") which is turned into a bearing from the start.
-2. **Colour segmentation.** The named colour is the palette RGB value of ``sim.world.COLOURS`` (what
-   "red" looks like in this world; no scenario information). A pixel matches when it is that colour
-   times a brightness factor: the best factor k = <p, c> / <c, c> must lie in [0.88, 1.08] for lit
-   top faces (or [0.45, 0.88] for shaded side faces, chromatic colours only, front view only) and the
-   residual |p - k c| must be small. Achromatic colours (white, black, silver) must also match the
-   palette value per channel within a few levels (hue says nothing there), and grey ones (white,
-   silver) use top faces only, as their shaded sides look like grey ground.
+1. **Parse the instruction** into a colour word (a CSS colour name) and a kind of thing (a noun of
+   the size lexicon, which gives its typical length, width and height; plurals are handled), both
+   from the general lexicons in flightapp/lexicon (``target_words``), and an optional compass
+   direction ("fly north-east and land on ...") which is turned into a bearing from the start.
+2. **Colour segmentation.** The named colour is its RGB in the colour lexicon, not any particular
+   world's paint. Light and shade scale a surface's brightness and keep its hue and saturation, so a
+   pixel of a chromatic colour matches on hue and saturation, with only lit faces in the down view
+   (roofs, not their sides); a grey (white, silver, black) matches unsaturated pixels of about its
+   brightness (``lexicon.colours.colour_mask``, tolerances in BaselineConfig).
 3. **Connected components and size check.** In the *down* (nadir) view each component is measured
    with a minimum-area rectangle. With the pinhole model (f = 112 px) and the altitude, the length
    and width in pixels become metres: size_m = size_px * (altitude - object height) / f, for every
-   category hypothesis (its height from ``CATEGORY_SIZES``). The blob is classified as the category
+   category hypothesis (its height from the size lexicon). The blob is classified as the kind
    whose footprint fits best (log-size error); it is **accepted** when the named category fits within
    tolerance and no other category fits clearly better, **rejected** otherwise. This is what tells the
    red truck from red cars (same colour, smaller) and from the blue truck (other colour: no blob at
@@ -54,6 +53,7 @@ mask over the stacked front (top) and down (bottom) views.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -61,15 +61,15 @@ from typing import Any
 import cv2
 import numpy as np
 
+from flightapp.common.camera_model import DOWN_CAMERA, FRONT_CAMERA
+from flightapp.lexicon.colours import colour_mask
+from flightapp.lexicon.sizes import SIZES_M
+from flightapp.lexicon.target import target_words
 from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.protocol import Observation, PolicyResult
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint
 from mission.search import expanding_square, parse_compass
-from sim.camera import DOWN_CAMERA, FRONT_CAMERA
-from sim.scenario import parse_target
-from sim.world import CATEGORY_SIZES, COLOURS
 
-_GREYS = ("white", "silver")
 _DEFAULTS = BaselineConfig()
 
 
@@ -89,24 +89,13 @@ def _sinc(x: float) -> float:
 
 # -- colour segmentation ----------------------------------------------------------------------------
 
-def colour_masks(img: np.ndarray, rgb: tuple[int, int, int], sides: bool,
-                 config: BaselineConfig = _DEFAULTS) -> np.ndarray:
-    """uint8 mask (255 = match) of pixels that are the colour `rgb` (lit, or shaded when `sides`)."""
+def colour_masks(img: np.ndarray, colour: str, sides: bool, config: BaselineConfig = _DEFAULTS) -> np.ndarray:
+    """uint8 mask (255 = match) of the pixels that look like the lexicon colour (lit faces only, or
+    shaded side faces too when `sides`)."""
     cfg = config
-    p = img.reshape(-1, 3).astype(np.float32)
-    c = np.asarray(rgb, np.float32)
-    cn = float(np.linalg.norm(c))
-    k = (p @ c) / (cn * cn)
-    resid = np.linalg.norm(p - k[:, None] * c[None, :], axis=1)
-    m = ((k > cfg.lit_gain_min) & (k < cfg.lit_gain_max)
-         & (resid < cfg.lit_resid_levels + cfg.resid_fraction * cn))
-    if float(c.max() - c.min()) < cfg.achromatic_spread:
-        # Achromatic (white, black, silver): hue says nothing, so ask for the colour itself.
-        m &= np.abs(p - c).max(axis=1) <= cfg.achromatic_tol
-    if sides:
-        m |= ((k >= cfg.shade_gain_min) & (k <= cfg.lit_gain_min)
-              & (resid < cfg.shade_resid_levels + cfg.resid_fraction * k * cn))
-    return (m.reshape(img.shape[:2]).astype(np.uint8)) * 255
+    return colour_mask(img, colour, hue_tol_deg=cfg.hue_tol_deg, saturation_ratio=cfg.saturation_ratio,
+                       min_value=cfg.min_value, lit_value_ratio=None if sides else cfg.lit_value_ratio,
+                       grey_saturation=cfg.grey_saturation, grey_value_tol=cfg.grey_value_tol)
 
 # -- detections ---------------------------------------------------------------------------------------
 
@@ -159,15 +148,23 @@ def _components(mask: np.ndarray):  # type: ignore[no-untyped-def]
     for i in range(1, n):
         yield i, labels, stats[i], cents[i]
 
+@functools.cache
+def _size_rivals(kind: str, margin: float) -> dict[str, tuple[float, float, float]]:
+    """The kind's own size and those of the lexicon's kinds that size can tell from it."""
+    L0, W0, _ = SIZES_M[kind]
+    return {k: s for k, s in SIZES_M.items()
+            if k == kind or abs(math.log(s[0] / L0)) + abs(math.log(s[1] / W0)) >= margin}
+
+
 def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
                 tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS) -> list[Detection]:
     """Named-colour blobs in the nadir view, measured in metres and classified by footprint size."""
     cfg = config
     cam = DOWN_CAMERA
-    mask = colour_masks(img, COLOURS[colour], sides=False, config=cfg)
+    mask = colour_masks(img, colour, sides=False, config=cfg)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     out = []
-    h_named = CATEGORY_SIZES[category][2] if category else 2.0
+    h_named = SIZES_M[category][2] if category else 2.0
     for i, labels, st, cen in _components(mask):
         x, y, w, h, area = (int(s) for s in st)
         if area < cfg.min_blob_px:
@@ -189,13 +186,13 @@ def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: 
         det.range_m = math.hypot(det.fwd_m, det.right_m)
         if category is not None:
             fits = {}
-            for cat, (L, W, H) in CATEGORY_SIZES.items():
+            for cat, (L, W, H) in _size_rivals(category, cfg.distinct_kind_margin).items():
                 zc = max(altitude_m - H, 1.0)
                 fits[cat] = abs(math.log(lpx * zc / cam.fx / L)) + abs(math.log(wpx * zc / cam.fx / W))
             best = min(fits, key=fits.__getitem__)
             det.best_category, det.fit = best, fits[category]
             tol = cfg.size_tol + cfg.size_tol_px / max(wpx, 1.0) + cfg.size_tol_px / max(lpx, 1.0)
-            L_named, W_named = CATEGORY_SIZES[category][0], CATEGORY_SIZES[category][1]
+            L_named, W_named = SIZES_M[category][0], SIZES_M[category][1]
             too_big = lpx * z / cam.fx > cfg.too_big_length_factor * L_named + cfg.too_big_length_margin_m
             if border:
                 # Cut by the image edge: only a clearly too-big blob says something (a reject).
@@ -215,10 +212,10 @@ def detect_front(img: np.ndarray, colour: str, category: str | None, altitude_m:
     """Named-colour blobs in the forward view, placed on the ground by ray-ground intersection."""
     cfg = config
     cam = FRONT_CAMERA
-    mask = colour_masks(img, COLOURS[colour], sides=colour not in _GREYS, config=cfg)
+    mask = colour_masks(img, colour, sides=True, config=cfg)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     R = cam.R_body_cam if tilt is None else tilt @ cam.R_body_cam
-    L, W, H = CATEGORY_SIZES[category] if category else (5.0, 2.5, 2.0)
+    L, W, H = SIZES_M[category] if category else (5.0, 2.5, 2.0)
     diag = math.hypot(L, W)
     out = []
     for _, _, st, cen in _components(mask):
@@ -320,7 +317,7 @@ class ColourBaselinePolicy:
         return {"baseline": self.config}
 
     def reset(self, instruction: str) -> None:
-        colour, category = parse_target(instruction)
+        colour, category = target_words(instruction)
         self._s = _State(colour=colour, category=category, compass=parse_compass(instruction))
 
     # -- main ---------------------------------------------------------------------------------------
@@ -337,8 +334,7 @@ class ColourBaselinePolicy:
             down = detect_down(obs.down, s.colour, s.category, alt, tilt, cfg)
             front = detect_front(obs.front, s.colour, s.category, alt, tilt, cfg)
             dets = down + front
-            masks = (colour_masks(obs.front, COLOURS[s.colour], s.colour not in _GREYS, cfg),
-                     colour_masks(obs.down, COLOURS[s.colour], False, cfg))
+            masks = (colour_masks(obs.front, s.colour, True, cfg), colour_masks(obs.down, s.colour, False, cfg))
         seen = self._update_candidates(obs, dets)
         info: dict[str, Any] = {"colour": s.colour, "category": s.category,
                                 "detections": [d.as_info() for d in sorted(dets, key=lambda d: -d.area_px)[:6]]}

@@ -134,10 +134,10 @@ class LearnedLandingCheck:
         return {"landing": self.config}
 
     def reset(self, instruction: str) -> str | None:
+        from flightapp.lexicon.target import target_words
         from flightapp.policies.landing.verifier import judges_words
-        from sim.scenario import parse_target
 
-        colour, category = parse_target(instruction)
+        colour, category = target_words(instruction)
         self._words = (colour or "", category or "")
         self._judged = judges_words(self._model.config, *self._words)
         self._records = []
