@@ -102,3 +102,13 @@ def test_target_words_come_from_the_lexicons() -> None:
     assert target_words("touch down on the red lorry") == ("red", "lorry")
     assert target_words("fly north-east and land on the tan tent") == ("tan", "tent")
     assert target_words("aterriza en el camión rojo") == (None, None)
+
+
+def test_the_shipped_css_table_is_matplotlib_s() -> None:
+    from matplotlib.colors import CSS4_COLORS, to_rgb
+
+    from flightapp.lexicon.colours import LEXICON_RGB
+
+    assert list(LEXICON_RGB) == list(CSS4_COLORS)
+    for name, hex_ in CSS4_COLORS.items():
+        assert LEXICON_RGB[name] == to_rgb(hex_), name

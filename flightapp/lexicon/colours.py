@@ -1,4 +1,5 @@
-"""Colour lexicon: the RGB value a colour word names, from matplotlib's CSS4 table (148 names).
+"""Colour lexicon: the RGB value a colour word names, from the CSS4 colour table (148 names, in
+css4_colours.json as matplotlib ships it; tests/test_lexicon.py checks the two agree).
 
 A pretrained vision-language backbone (the paper's Qwen2.5-VL) knows what "orange" looks like
 before it ever flies; the ``tiny`` backbone's vision encoder is trained here from scratch, so a
@@ -15,11 +16,21 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 
+import json
+from pathlib import Path
+
 import cv2
 import numpy as np
-from matplotlib.colors import CSS4_COLORS, to_rgb
 
-LEXICON_RGB: dict[str, tuple[float, float, float]] = {name: to_rgb(hex_) for name, hex_ in CSS4_COLORS.items()}
+# A table of data, not matplotlib's module: an onboard install has no plotting library.
+CSS4_HEX: dict[str, str] = json.loads((Path(__file__).with_name("css4_colours.json")).read_text())
+
+
+def _rgb(hex_: str) -> tuple[float, float, float]:
+    return (int(hex_[1:3], 16) / 255.0, int(hex_[3:5], 16) / 255.0, int(hex_[5:7], 16) / 255.0)
+
+
+LEXICON_RGB: dict[str, tuple[float, float, float]] = {name: _rgb(hex_) for name, hex_ in CSS4_HEX.items()}
 FEATURE_DIM = 4  # centred RGB in [-1, 1] and a "a colour was named" flag
 _WORD = re.compile(r"[a-z]+")
 
