@@ -9,7 +9,7 @@ as on a flight controller.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -49,12 +49,6 @@ class AttitudeSetpoint:
     quaternion: np.ndarray  # w, x, y, z body->NED
     thrust_n: float
     yaw_rate_ff: float = 0.0
-
-
-@dataclass
-class _Integrators:
-    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    rate: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 class PositionVelocityController:

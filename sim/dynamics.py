@@ -44,11 +44,6 @@ class QuadParams:
     body_cda_m2: float = 0.02  # quadratic drag area of the frame and payload
     gear_height_m: float = 0.15  # CG above the skids (the model's contact points)
 
-    @property
-    def hover_thrust_n(self) -> float:
-        return self.mass_kg * GRAVITY
-
-
 # PX4 quad-X motor order: 0 front-right (CCW), 1 rear-left (CCW), 2 front-left (CW), 3 rear-right (CW).
 # A CCW prop's reaction torque yaws the body clockwise from above, i.e. positive NED yaw.
 MOTOR_YAW_SIGN = np.array([1.0, 1.0, -1.0, -1.0])

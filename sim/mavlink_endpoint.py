@@ -234,17 +234,8 @@ class MavlinkEndpoint:
     # ------------------------------------------------------------------ public
 
     @property
-    def local_address(self) -> Address:
-        return self._sock.getsockname()
-
-    @property
     def local_port(self) -> int:
         return self._sock.getsockname()[1]
-
-    def add_target(self, address: Address) -> None:
-        """Also stream to `address` (e.g. QGC on 14550) whether or not it ever talks to us."""
-        if address not in self._targets:
-            self._targets.append(address)
 
     def close(self) -> None:
         self._sock.close()

@@ -221,11 +221,6 @@ class World:
     def distractors(self) -> tuple[WorldObject, ...]:
         return tuple(obj for obj in self.objects if not obj.is_target)
 
-    @property
-    def target_description(self) -> str:
-        return f"{self.target_colour} {self.target_category}"
-
-
 def _radius(length: float, width: float) -> float:
     return 0.5 * math.hypot(length, width)
 

@@ -148,8 +148,3 @@ def heatmap_loss(logits: Tensor, target: Tensor) -> Tensor:
     return -(t * logp).sum(-1).mean()
 
 
-def peak_confidence(probs: Tensor) -> Tensor:
-    """(B,) the heatmap's peak probability (1/128 = uniform)."""
-    return probs.flatten(1).max(-1).values
-
-

@@ -43,11 +43,6 @@ class Telemetry:
     battery_remaining: float  # 0..1
     battery_voltage_v: float
 
-    @property
-    def speed_ms(self) -> float:
-        return float(np.linalg.norm(self.velocity_ned[:2]))
-
-
 class Clock(Protocol):
     """The runner's time source: wall-clock monotonic on a real link, sim time in lockstep."""
 
