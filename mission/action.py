@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mission.angles import wrap_pi_half_open
+
 
 @dataclass(frozen=True)
 class ActionSpec:
@@ -60,5 +62,13 @@ def waypoint_endpoint(
         r = dx / dyaw
         n += r * (math.sin(yaw_rad + dyaw) - math.sin(yaw_rad))
         e -= r * (math.cos(yaw_rad + dyaw) - math.cos(yaw_rad))
-    heading = (yaw_rad + dyaw + math.pi) % (2 * math.pi) - math.pi
+    heading = wrap_pi_half_open(yaw_rad + dyaw)
     return (n, e, z + dz), heading
+
+
+def chord_to_dx(chord_m: float, dyaw: float) -> float:
+    """The waypoint dx whose arc (turning by dyaw) ends ``chord_m`` straight-line metres from its start.
+
+    The chord of an arc of length dx turning by dyaw is dx * sinc(dyaw / 2)."""
+    half = dyaw / 2
+    return chord_m / (1.0 if abs(half) < 1e-9 else math.sin(half) / half)

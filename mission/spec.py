@@ -37,6 +37,7 @@ from typing import Any
 
 import tomli_w
 
+from mission.angles import wrap_pi
 from mission.envelope import EnvelopeLimits
 from mission.state_machine import AbortAction, StateMachineConfig
 
@@ -342,11 +343,6 @@ class DirectionPrior:
     inside_radius: bool | None  # within rough_target.radius_m, None when no radius is known
 
 
-def wrap_pi(angle_rad: float) -> float:
-    """Wrap to [-pi, pi]."""
-    return math.remainder(angle_rad, math.tau)
-
-
 def sector_label(eta_rad: float) -> str:
     """Coarse 8-sector label of a relative bearing (each sector 45 deg wide, centred on its name)."""
     return _SECTORS[round(wrap_pi(eta_rad) / (math.pi / 4)) % 8]
@@ -388,5 +384,4 @@ __all__ = [
     "instruction_targets",
     "sector_label",
     "validate_instruction",
-    "wrap_pi",
 ]

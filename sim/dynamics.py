@@ -86,7 +86,7 @@ class QuadDynamics:
         params: QuadParams | None = None,
         seed: int = 0,
     ) -> None:
-        import jsbsim
+        import jsbsim  # deferred: jsbsim, the [sim] extra
 
         self.params = params or QuadParams()
         self.dt = dt

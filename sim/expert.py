@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
+from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, chord_to_dx, waypoint_endpoint
+from mission.angles import wrap_pi_half_open
 from sim.scenario import Scenario
 from sim.world import World
 
@@ -32,14 +33,6 @@ STOP_RADIUS_M = 3.0  # stop (hand over to landing) when this close horizontally
 MAX_TURN_WHILE_MOVING_RAD = math.radians(60.0)  # turn in place if the heading error is larger
 LOW_ALT_MARGIN_M = 8.0  # below (desired altitude - margin) climb first, creeping forward
 LOW_ALT_MAX_DX_M = 1.0
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
-def _sinc(x: float) -> float:
-    return 1.0 if abs(x) < 1e-9 else math.sin(x) / x
 
 
 @dataclass(frozen=True)
@@ -106,7 +99,7 @@ class Expert:
         alt = -z
         dn, de = goal_ne[0] - n, goal_ne[1] - e
         dist = math.hypot(dn, de)
-        err = _wrap(math.atan2(de, dn) - yaw_rad)
+        err = wrap_pi_half_open(math.atan2(de, dn) - yaw_rad)
         dyaw = min(max(err, -spec.dyaw_max), spec.dyaw_max)
         # Over the step the chord of the flown arc points at the mean heading yaw + dyaw / 2.
         residual = err - dyaw / 2
@@ -118,7 +111,7 @@ class Expert:
             chord = min(spec.dx_max * speed_frac, dist * math.cos(residual))
             if alt < alt_des - LOW_ALT_MARGIN_M:
                 chord = min(chord, LOW_ALT_MAX_DX_M)
-        dx = chord / _sinc(dyaw / 2)
+        dx = chord_to_dx(chord, dyaw)
         dz = alt - alt_des  # positive descends
         return Waypoint(*spec.clip(dx, dz, dyaw))
 

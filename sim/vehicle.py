@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pymap3d
 
+from mission.angles import wrap_pi_half_open
 from sim.battery import Battery, BatteryParams
 from sim.controller import (
     AttitudeRateController,
@@ -27,7 +28,7 @@ from sim.controller import (
 )
 from sim.dynamics import Environment, QuadDynamics, QuadParams
 from sim.faults import PILOT_SWITCH_MODES, Fault, FaultEvent, FaultSchedule, LinkState, parse_fault
-from sim.rotations import quat_from_euler, wrap_pi
+from sim.rotations import quat_from_euler
 from sim.state import BatteryState, CommandResult, FlightMode, GeoPoint, StatusText, VehicleState
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)  # PX4 SITL's default home (Zurich)
@@ -459,7 +460,7 @@ class SimVehicle:
                 c, s = math.cos(yaw), math.sin(yaw)
                 v = np.array([c * sp.velocity[0] - s * sp.velocity[1], s * sp.velocity[0] + c * sp.velocity[1],
                               sp.velocity[2]])
-                self._yaw_sp = wrap_pi(self._yaw_sp + sp.yaw_rate_rad_s * dt)
+                self._yaw_sp = wrap_pi_half_open(self._yaw_sp + sp.yaw_rate_rad_s * dt)
                 yaw_rate_ff = sp.yaw_rate_rad_s
             else:
                 v = sp.velocity.copy()
@@ -526,8 +527,8 @@ class SimVehicle:
     def _slew_yaw(self, target: float, dt: float) -> float:
         """Move the heading setpoint toward target at MPC_YAWRAUTO_MAX, so big steps stay smooth."""
         step = math.radians(self.params["MPC_YAWRAUTO_MAX"]) * dt
-        err = wrap_pi(target - self._yaw_sp)
-        return wrap_pi(self._yaw_sp + max(-step, min(step, err)))
+        err = wrap_pi_half_open(target - self._yaw_sp)
+        return wrap_pi_half_open(self._yaw_sp + max(-step, min(step, err)))
 
     def _land_detector(self, rb, vel_sp: np.ndarray, dt: float) -> None:  # type: ignore[no-untyped-def]
         """PX4-like: on the ground, not climbing, wanting to descend -> landed; auto-disarm after it."""

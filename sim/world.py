@@ -88,7 +88,7 @@ WIDE_CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
 # category word must be mapped to a size by way of the text embedding; a ridge fit from MiniLM
 # embeddings to footprints over the seen + wide words does worse than the mean, leave-one-out, and
 # with these ~equals it, but then puts "boat" at 6.8 x 2.6 m (true 7.0 x 2.5; bicycle still 4.1 x
-# 1.6 against 1.8 x 0.6; docs/experiments.md, "Session 11"). Same rules as the wide words; single
+# 1.6 against 1.8 x 0.6). Same rules as the wide words; single
 # words only, none a synonym of a seen word, nothing narrower than 0.5 m or taller than 4 m.
 BROAD_CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
     "sedan": (4.8, 1.8, 1.45), "taxi": (4.7, 1.8, 1.5), "hatchback": (4.0, 1.75, 1.5),

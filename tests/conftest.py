@@ -8,6 +8,7 @@ from collections.abc import Callable
 
 import pytest
 
+from flightapp.common import net
 from flightapp.common.workers import THREADS_ENV, share_cores
 
 # Under pytest-xdist every worker is a process of its own: torch on every core in each of them slows all of
@@ -30,13 +31,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.xdist_group("realtime"))
 
 
-def _free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def free_port() -> Callable[[str], int]:
     """`free_port("udp")` / `free_port("tcp")`: a loopback port free right now (tests run in parallel)."""
-    return lambda kind="udp": _free_port(socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)
+    return lambda kind="udp": net.free_port(socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)

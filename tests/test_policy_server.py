@@ -257,7 +257,7 @@ def test_a_token_is_required_when_set_and_off_loopback() -> None:
             RemotePolicy(url(server)).connect()
         with pytest.raises(HandshakeError, match="unauthenticated"):
             RemotePolicy(url(server), token="guess").connect()
-        # infer before hello is refused too
+        # an infer before hello is refused as well
         assert _raw(server, [wire.encode("infer", **_infer_fields(1))], hello=False)[0]["fatal"]
         ok = client(server, token="s3cret")
         assert ok.predict(obs()).waypoint.dx == 4.0

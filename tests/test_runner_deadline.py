@@ -73,7 +73,8 @@ def test_late_policy_hovers_then_silent_policy_yields_to_the_operator(tmp_path: 
     assert result.deadline_misses >= 3
     outputs = [m.data for m in read_messages(log.path, ["/policy/output"])]
     missed = [o for o in outputs if not o["answered"]]
-    assert missed and all(o["latency_s"] < 0.3 + 0.2 for o in missed)  # the runner waited no longer than the deadline
+    # the runner waited at most the deadline
+    assert missed and all(o["latency_s"] < 0.3 + 0.2 for o in missed)
     # While the policy was late the vehicle was told to hover: zero setpoints after the first miss.
     setpoints = [m for m in read_messages(log.path, ["/setpoint", "/policy/output"])]
     first_miss = next(i for i, m in enumerate(setpoints) if m.topic == "/policy/output" and not m.data["answered"])

@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from mission.angles import wrap_pi_half_open
 from mission.search import (
     POINT_REACHED_M,
     POINT_SPACING_M,
@@ -34,7 +35,7 @@ def test_sector_sweep_stays_within_its_sector() -> None:
     bearing = math.radians(135.0)
     for n, e in sector_sweep((0.0, 0.0), bearing):
         off = math.atan2(e, n) - bearing
-        assert abs((off + math.pi) % (2 * math.pi) - math.pi) < math.radians(25.0)
+        assert abs(wrap_pi_half_open(off)) < math.radians(25.0)
         assert 50.0 <= math.hypot(n, e) <= 420.0
 
 

@@ -329,7 +329,7 @@ def test_sim_camera_freezes_and_goes_black_on_schedule() -> None:
                                    CameraBlackFault(at_s=6.0, duration_s=1.0)])
     world = default_scenario().world()
     cam = SimCameraSource(world, lambda: v.pose_snapshot[:2], v.camera_fault)
-    plain = SimCameraSource(world, lambda: v.pose_snapshot[:2])  # the old constructor still works
+    plain = SimCameraSource(world, lambda: v.pose_snapshot[:2])  # no fault source: never faulted
     v.arm()
     v.takeoff(10.0)
     v.run_for(2.9)

@@ -28,6 +28,7 @@ from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode as MavFlightMode
 from mavsdk.asyncio.plugins.telemetry import LandedState, TelemetryAsync
 
+from mission.angles import wrap_pi_half_open
 from sim.control_port import ControlClient
 from sim.sitl import SitlConfig, SitlThread
 
@@ -85,10 +86,6 @@ async def sim_sleep(ctrl: ControlClient, seconds: float, timeout_s: float = 30.0
     while ctrl.call({"cmd": "state"})["time_s"] < t_end:
         assert time.monotonic() < deadline, "sim time stalled"
         await asyncio.sleep(0.01)
-
-
-def angle_diff(a: float, b: float) -> float:
-    return (a - b + math.pi) % (2 * math.pi) - math.pi
 
 
 def along_cross(d: tuple[float, float], heading: float) -> tuple[float, float]:
@@ -186,7 +183,8 @@ async def _full_flight(mav_port: int, ctl_port: int) -> None:
         await off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
         await sim_sleep(ctrl, 1.0)
         yaw1 = await client.yaw_rad()
-        assert abs(math.degrees(angle_diff(yaw1, yaw0)) - 90.0) < 12.0, math.degrees(angle_diff(yaw1, yaw0))
+        turned_deg = math.degrees(wrap_pi_half_open(yaw1 - yaw0))
+        assert abs(turned_deg - 90.0) < 12.0, turned_deg
 
         # Leg 2: forward again, now along the new heading.
         p2 = await client.local_ned()
@@ -196,7 +194,7 @@ async def _full_flight(mav_port: int, ctl_port: int) -> None:
         await sim_sleep(ctrl, 2.0)
         p3 = await client.local_ned()
         d = (p3[0] - p2[0], p3[1] - p2[1])
-        assert abs(math.degrees(angle_diff(math.atan2(d[1], d[0]), yaw0 + math.pi / 2))) < 15.0, d
+        assert abs(math.degrees(wrap_pi_half_open(math.atan2(d[1], d[0]) - (yaw0 + math.pi / 2)))) < 15.0, d
         assert abs(math.hypot(*d) - 6.0) < 2.0, d
 
         await off.stop()

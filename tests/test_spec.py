@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from mission.angles import wrap_pi, wrap_pi_half_open
 from mission.envelope import EnvelopeLimits
 from mission.spec import (
     MissionSpec,
@@ -18,7 +19,6 @@ from mission.spec import (
     direction_prior,
     sector_label,
     validate_instruction,
-    wrap_pi,
 )
 from mission.state_machine import AbortAction
 
@@ -187,6 +187,9 @@ def test_bearing_only_prior():
 def test_wrap_pi_range_and_equivalence(a):
     w = wrap_pi(a)
     assert -math.pi <= w <= math.pi
+    h = wrap_pi_half_open(a)
+    assert -math.pi <= h < math.pi
+    assert math.isclose(h, w, abs_tol=1e-9) or math.isclose(abs(h - w), math.tau)  # the same angle
     assert math.isclose(math.cos(w), math.cos(a), abs_tol=1e-9) and math.isclose(
         math.sin(w), math.sin(a), abs_tol=1e-9
     )

@@ -54,8 +54,9 @@ def test_a_turn_is_spread_over_the_step_and_corrected_by_the_heading_error() -> 
 
 
 def test_the_lockstep_red_truck_flight_does_not_pitch_back_and_forth_every_step(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    # The braking law this replaced pitched the airframe 0-27 deg every second in cruise (tilt p95
-    # 22 deg on this flight, forward setpoint 5 -> 0.5 -> 5 m/s around each replan); now p95 ~11 deg.
+    # StepTrack keeps the forward setpoint smooth across replans: a law that brakes to each step's end
+    # pitches the airframe 0-27 deg every second in cruise (tilt p95 22 deg on this flight, forward
+    # setpoint 5 -> 0.5 -> 5 m/s around each replan); StepTrack's p95 is ~11 deg.
     import contextlib
     import io
     import json
@@ -80,4 +81,5 @@ def test_the_lockstep_red_truck_flight_does_not_pitch_back_and_forth_every_step(
     assert len(tilts) > 100 and len(forward) > 100
     assert float(np.percentile(tilts, 95)) < 15.0
     jumps = np.abs(np.diff(forward))
-    assert float(jumps.mean()) < 0.15 and float(jumps.max()) < 3.0  # was 0.38 and 4.7 m/s
+    # braking to each step's end gives 0.38 and 4.7 m/s
+    assert float(jumps.mean()) < 0.15 and float(jumps.max()) < 3.0

@@ -19,19 +19,19 @@ def main(argv: list[str]) -> int:
                    help="remote: concurrent vehicles for the throughput run")
     args = p.parse_args(argv)
     if args.what == "camera":
-        from sim.camera_bench import bench_camera
+        from sim.camera_bench import bench_camera  # deferred: each bench loads only its own code
 
         res = bench_camera(n_frames=args.frames)
         print(f"camera stub, 224x224, one core: front {res['front_fps']:.0f} fps, down {res['down_fps']:.0f} fps, "
               f"both {res['both_fps']:.0f} pairs/s (goal >= 200 fps per camera: "
               f"{'met' if min(res['front_fps'], res['down_fps']) >= 200 else 'NOT met'})")
     elif args.what == "remote":
-        from flightapp.evaluation.bench_remote import bench_remote
+        from flightapp.evaluation.bench_remote import bench_remote  # deferred: as above
 
         res = bench_remote(steps=args.steps, vehicles=args.vehicles)
     else:
         try:
-            from flightapp.evaluation.bench_policy import bench_policy
+            from flightapp.evaluation.bench_policy import bench_policy  # deferred: torch
         except ImportError as e:
             raise UserError(f"policy benchmark unavailable: {e}") from None
         res = bench_policy(steps=args.steps)  # prints its table as it goes

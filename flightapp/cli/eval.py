@@ -8,12 +8,12 @@ from flightapp.evaluation import evaluate
 from flightapp.evaluation.evaluate import DEFAULT_POLICIES, PRIOR_MODES
 from flightapp.policies.landing.checks import LANDING_CHECKS
 from flightapp.sitl.episodes import MAX_EVAL_EPISODES
+from flightapp.sitl.policies import sim_policy_names
 from mission.spec import MissionSpecError, Thresholds
+from sim.scenario import SPLITS
 
 
 def main(argv: list[str]) -> int:
-    from sim.scenario import SPLITS
-
     p = ArgumentParser(prog="flightapp eval", description=evaluate.__doc__)
     p.add_argument("--split", default="seen", choices=list(SPLITS),
                    help="wide, broad: the training-only vocabularies (sim/scenario.py), to check what "
@@ -47,7 +47,6 @@ def main(argv: list[str]) -> int:
         raise UserError(f"--episodes >= 1 and --start-index >= 0, within the first {MAX_EVAL_EPISODES} "
                         "episodes")
     policies = args.policy or list(DEFAULT_POLICIES)
-    from flightapp.sitl.policies import sim_policy_names
 
     for name in policies:
         if name not in sim_policy_names():

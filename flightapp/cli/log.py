@@ -7,6 +7,7 @@ from pathlib import Path
 
 from flightapp.cli.arguments import ArgumentParser, output_file
 from flightapp.common.errors import UserError
+from flightapp.logs.reader import NotMcapError, inspect, repair
 
 
 def main(argv: list[str]) -> int:
@@ -20,8 +21,6 @@ def main(argv: list[str]) -> int:
     rep.add_argument("-o", "--output", type=output_file,
                      help="output path (default FILE with .repaired.mcap)")
     args = p.parse_args(argv)
-
-    from flightapp.logs.reader import NotMcapError, inspect, repair
 
     src = Path(args.file)
     if not src.is_file():

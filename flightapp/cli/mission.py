@@ -11,6 +11,7 @@ import argparse
 import asyncio
 import json
 import math
+import os
 import signal
 import sys
 from dataclasses import dataclass
@@ -21,14 +22,25 @@ import numpy as np
 
 from flightapp.cli.arguments import ArgumentParser, int_in
 from flightapp.common.errors import UserError
+from flightapp.flight.cameras.opencv import VideoCaptureSource
 from flightapp.flight.runner import FlightConfig, MissionResult, MissionRunner, OperatorInbox, RunnerConfig
+from flightapp.flight.vehicles.mavsdk_vehicle import MavsdkVehicle
+from flightapp.flight.vehicles.protocol import ScaledWallClock, VehicleError
+from flightapp.logs.monitor_link import MonitorServer
+from flightapp.logs.writer import FlightLog, LogError
 from flightapp.policies.assisted.config import AssistedConfig
 from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.landing.checks import LANDING_CHECKS, make_landing_check
 from flightapp.policies.landing.config import LandingCheckConfig
 from flightapp.policies.overrides import COMPONENTS, check_components, configured
+from flightapp.serving.client import RemotePolicy
+from flightapp.sitl.camera import SimCameraSource
+from flightapp.sitl.embedded import EmbeddedSitl
+from flightapp.sitl.policies import make_sim_policy
+from flightapp.sitl.pose_client import SimPoseClient
 from mission.leads import LeadsConfig
 from mission.spec import MissionSpec, MissionSpecError, validate_instruction
+from sim.scenario import DEFAULT_SCENARIO_PATH, ScenarioError, default_scenario, load_scenario, parse_target
 
 SUCCESS_RADIUS_M = 20.0
 URL_SCHEMES = ("udpin://", "udpout://", "udp://", "tcpin://", "tcpout://", "tcp://", "serial://")
@@ -91,7 +103,6 @@ def main(argv: list[str]) -> int:
         raise UserError(f"unsupported vehicle URL {args.connect!r} (use e.g. udpin://0.0.0.0:14540)")
     if not args.speed > 0:
         raise UserError("--speed must be > 0")
-    from flightapp.sitl.policies import make_sim_policy
 
     if args.policy.startswith(REMOTE_SCHEMES):
         policy = _remote_policy(args, spec)
@@ -114,13 +125,9 @@ REMOTE_SCHEMES = ("ws://", "wss://")
 
 def _remote_policy(args: argparse.Namespace, spec: MissionSpec):  # type: ignore[no-untyped-def]
     """A connected client of `flightapp serve` (handshake checked before anything flies)."""
-    import os
-
-    from flightapp.serving.client import RemotePolicy
-
     expect = None
     if args.checkpoint:
-        from flightapp.freqnav.checkpoint import CheckpointError, read_meta
+        from flightapp.freqnav.checkpoint import CheckpointError, read_meta  # deferred: torch
 
         try:
             expect = str(read_meta(Path(args.checkpoint)).get("sha256", "")) or None
@@ -167,8 +174,6 @@ def _check_config(spec: MissionSpec) -> None:
 
 
 def _scenario(path: str | None):  # type: ignore[no-untyped-def]
-    from sim.scenario import ScenarioError, default_scenario, load_scenario
-
     try:
         return load_scenario(path) if path else default_scenario()
     except ScenarioError as e:
@@ -176,8 +181,6 @@ def _scenario(path: str | None):  # type: ignore[no-untyped-def]
 
 
 def _open_log(log_dir: str, instruction: str):  # type: ignore[no-untyped-def]
-    from flightapp.logs.writer import FlightLog, LogError
-
     try:
         return FlightLog.open(Path(log_dir), instruction)
     except LogError as e:
@@ -186,8 +189,6 @@ def _open_log(log_dir: str, instruction: str):  # type: ignore[no-untyped-def]
 
 def _target_for(scenario, instruction: str) -> Target | None:  # type: ignore[no-untyped-def]
     """The world object the instruction describes (the scenario's target, or a matching object)."""
-    from sim.scenario import parse_target
-
     world = scenario.world()
     colour, category = parse_target(instruction)
     candidates = [o for o in world.objects if (colour is None or o.colour == colour)
@@ -211,10 +212,6 @@ def _with_scenario_prior(spec: MissionSpec, scenario) -> MissionSpec:  # type: i
 
 
 async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target | None, str]:  # type: ignore[no-untyped-def]
-    from flightapp.flight.cameras.opencv import VideoCaptureSource
-    from flightapp.flight.vehicles.protocol import VehicleError
-    from flightapp.sitl.camera import SimCameraSource
-
     spec = _with_scenario_prior(spec, scenario)
     operator = OperatorInbox()
     loop = asyncio.get_running_loop()
@@ -227,18 +224,12 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                                  "landing_check": args.landing_check})
     try:
         if args.lockstep:
-            from flightapp.sitl.episodes import lockstep_world
+            from flightapp.sitl.episodes import lockstep_world  # deferred: pymavlink, the [sim] extra
 
             sitl_world = lockstep_world(scenario, args.seed)
             vehicle, camera = sitl_world.vehicle, sitl_world.camera
         else:
-            from flightapp.flight.vehicles.mavsdk_vehicle import MavsdkVehicle
-            from flightapp.flight.vehicles.protocol import ScaledWallClock
-
             if args.connect is None:
-                from flightapp.sitl.embedded import EmbeddedSitl
-                from flightapp.sitl.pose_client import SimPoseClient
-
                 sitl = EmbeddedSitl(_scenario_file(args.scenario), args.speed, args.seed)
                 sitl.start()
                 url = sitl.url
@@ -251,8 +242,6 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
                         raise UserError("give both --front-camera and --down-camera")
                     camera = VideoCaptureSource(args.front_camera, args.down_camera)
                 elif scenario is not None:
-                    from flightapp.sitl.pose_client import SimPoseClient
-
                     client = SimPoseClient(args.sim_control)
                     camera = SimCameraSource(scenario.world(), client.pose, client.camera_fault)
                 else:
@@ -267,13 +256,11 @@ async def _fly(args, spec, scenario, policy, log) -> tuple[MissionResult, Target
         server = None
         try:
             if args.monitor_port is not None:
-                from flightapp.logs.monitor_link import MonitorServer
-
                 server = MonitorServer(runner, operator, port=args.monitor_port)
                 port = await server.start()
                 print(f"monitor: flightapp monitor --port {port}", file=sys.stderr)
             if args.tui:
-                from flightapp.logs.tui import fly_with_monitor
+                from flightapp.logs.tui import fly_with_monitor  # deferred: textual, the [tui] extra
 
                 result = await fly_with_monitor(runner, operator)
             else:
@@ -299,8 +286,6 @@ def _on_signal(operator: OperatorInbox, sig: int) -> None:
 
 
 def _scenario_file(path: str | None) -> Path:
-    from sim.scenario import DEFAULT_SCENARIO_PATH
-
     return Path(path) if path else Path(DEFAULT_SCENARIO_PATH)
 
 

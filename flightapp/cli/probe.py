@@ -6,12 +6,11 @@ import argparse
 
 from flightapp.cli.arguments import ArgumentParser
 from flightapp.common.errors import UserError
+from flightapp.policies.registry import SHIPPED_CHECKPOINTS
 from flightapp.training import grounding_probe
 
 
 def main(argv: list[str]) -> int:
-    from flightapp.policies.registry import SHIPPED_CHECKPOINTS
-
     p = ArgumentParser(prog="flightapp probe", description=grounding_probe.__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINTS["freqnav"]),

@@ -25,7 +25,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--max-batch", type=int_in(1), default=8)
     a = p.parse_args(argv)
     if a.device == "cuda":
-        import torch
+        import torch  # deferred: torch, only to check for a GPU
 
         if not torch.cuda.is_available():
             raise UserError("--device cuda: no CUDA device here")

@@ -19,3 +19,9 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 80) -> bytes:
     if not ok:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes()
+
+
+def decode_jpeg(data: bytes | np.ndarray) -> np.ndarray | None:
+    """Decode JPEG bytes to an RGB (HxWx3) uint8 image, or None if they do not decode."""
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

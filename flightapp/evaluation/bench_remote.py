@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import socket
 import statistics
 import subprocess
 import sys
@@ -21,23 +20,19 @@ from typing import Any
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.common.net import free_port
+from flightapp.policies.protocol import Observation
+from flightapp.policies.registry import SHIPPED_CHECKPOINTS
+from flightapp.serving.client import RemotePolicy
+from mission.spec import DirectionPrior
+from sim.camera import CameraRig
+from sim.rotations import quat_from_euler
+from sim.scenario import default_scenario
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _observations(n: int) -> list[Any]:
-    from flightapp.policies.protocol import Observation
-    from mission.spec import DirectionPrior
-    from sim.camera import CameraRig
-    from sim.rotations import quat_from_euler
-    from sim.scenario import default_scenario
-
     scenario = default_scenario()
     rig = CameraRig(scenario.world())
     out = []
@@ -66,14 +61,12 @@ def _start_server(port: int) -> subprocess.Popen[str]:
 
 def bench_remote(steps: int = 40, vehicles: int = 4) -> dict[str, Any]:
     """Run the benchmark (prints as it goes) and return its figures."""
-    from flightapp.freqnav.policy import load_policy
-    from flightapp.policies.registry import SHIPPED_CHECKPOINTS
-    from flightapp.serving.client import RemotePolicy
+    from flightapp.freqnav.policy import load_policy  # deferred: torch
 
     obs = _observations(steps)
     local = load_policy(SHIPPED_CHECKPOINTS["freqnav"])
     local.reset(obs[0].instruction)
-    port = _free_port()
+    port = free_port()
     server = _start_server(port)
     try:
         url = f"ws://127.0.0.1:{port}"
@@ -125,8 +118,6 @@ def bench_remote(steps: int = 40, vehicles: int = 4) -> dict[str, Any]:
 
 
 def _throughput(url: str, obs: list[Any], vehicles: int) -> dict[str, Any]:
-    from flightapp.serving.client import RemotePolicy
-
     def run(n_vehicles: int) -> tuple[float, list[int]]:
         clients = [RemotePolicy(url, timeout_s=30.0) for _ in range(n_vehicles)]
         for c in clients:

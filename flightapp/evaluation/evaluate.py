@@ -19,8 +19,19 @@ from typing import Any
 
 from flightapp.common.workers import share_cores
 from flightapp.evaluation.compare import paired_line, paired_rows
-from flightapp.sitl.episodes import SPLIT_SEED_BASE, episode_scenario
-from mission.spec import Thresholds
+from flightapp.flight.runner import MissionRunner, RunnerConfig
+from flightapp.policies.landing.checks import make_landing_check
+from flightapp.sitl.episodes import (
+    SPLIT_SEED_BASE,
+    episode_scenario,
+    lockstep_world,
+    rough_target_for,
+    scenario_area,
+)
+from flightapp.sitl.policies import make_sim_policy
+from mission.metrics import EpisodeResult, aggregate
+from mission.spec import MissionSpec, Thresholds, Timeouts
+from sim.expert import expert_path, gt_path_length
 
 DEFAULT_POLICIES = ("random", "fixed", "baseline", "freqnav-unrouted", "freqnav", "oracle")
 # benchmark: every episode gets a rough target area (TravelUAV gives a direction prior at every step);
@@ -45,8 +56,6 @@ _POLICY_CACHE: dict[str, Any] = {}
 
 
 def _policy(name: str, scenario, checkpoint: str | None):  # type: ignore[no-untyped-def]
-    from flightapp.sitl.policies import make_sim_policy
-
     if name == "oracle":
         return make_sim_policy(name, scenario)
     key = f"{name}:{checkpoint}"
@@ -57,12 +66,6 @@ def _policy(name: str, scenario, checkpoint: str | None):  # type: ignore[no-unt
 
 def run_episode(ep: EpisodeSpec) -> dict[str, Any]:
     """Fly one episode in lockstep and return its metrics inputs (plain types, for pickling)."""
-    from flightapp.flight.runner import MissionRunner, RunnerConfig
-    from flightapp.policies.landing.checks import make_landing_check
-    from flightapp.sitl.episodes import lockstep_world, rough_target_for, scenario_area
-    from mission.spec import MissionSpec, Timeouts
-    from sim.expert import expert_path, gt_path_length
-
     scenario = episode_scenario(ep.split, ep.index)
     sitl = lockstep_world(scenario, seed=ep.index)
     world = sitl.world
@@ -106,8 +109,6 @@ def evaluate(policies: list[str], split: str, episodes: int, workers: int, max_s
              landing_check: str = "none") -> dict[str, Any]:
     """Run every policy on the same scenarios (episodes start_index .. start_index + episodes - 1);
     return the table rows and per-episode results."""
-    from mission.metrics import EpisodeResult, aggregate
-
     jobs = [EpisodeSpec(p, split, i, max_steps, None if p == "oracle" else checkpoint, prior, stop_threshold,
                         landing_check)
             for i in range(start_index, start_index + episodes) for p in policies]
@@ -152,7 +153,7 @@ def _progress(total: int, enabled: bool):  # type: ignore[no-untyped-def]
     if not enabled:
         return _NoBar()
     try:
-        from tqdm import tqdm
+        from tqdm import tqdm  # deferred: optional ([train] extra); without it, no bar
 
         return tqdm(total=total, desc="episodes", unit="ep", file=sys.stderr)
     except ImportError:

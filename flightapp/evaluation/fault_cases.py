@@ -8,6 +8,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from flightapp.logs.reader import LoggedEvent, read_messages
+from flightapp.logs.schema import EventKind, Topics
+
 FAULT_STEP = 5  # navigation step at which every fault starts
 MAX_STEPS = 30  # navigation horizon of a case (short missions)
 AFTER_S = 40.0  # sim seconds the vehicle is watched after the app ends (its own failsafes)
@@ -95,9 +98,6 @@ def judge(case: FaultCase, log_path: Path, phase: str, reason: str, fault_ns: in
     """Classify what happened from the MCAP and the vehicle's fate, and check the invariants.
 
     ``fault_ns`` is the fault's time on the log's clock (sim time in lockstep, epoch time otherwise)."""
-    from flightapp.logs.reader import LoggedEvent, read_messages
-    from flightapp.logs.schema import EventKind, Topics
-
     outputs, transitions, setpoints, states, faults, events = [], [], [], [], [], []
     for m in read_messages(log_path):
         t = m.log_time_ns

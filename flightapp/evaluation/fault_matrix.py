@@ -23,12 +23,14 @@ import errno
 import json
 import math
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from flightapp.common.net import free_port
 from flightapp.evaluation.fault_cases import (
     AFTER_S,
     CASES,
@@ -38,8 +40,18 @@ from flightapp.evaluation.fault_cases import (
     FaultOutcome,
     judge,
 )
+from flightapp.evaluation.fault_matrix_sitl import run_mavlink_case
+from flightapp.flight.runner import MissionRunner, RunnerConfig
+from flightapp.logs.schema import EventKind
+from flightapp.logs.writer import FlightLog
 from flightapp.policies.protocol import Observation, PolicyResult, PolicyUnavailable
+from flightapp.policies.registry import make_policy
+from flightapp.serving.client import RemotePolicy
+from flightapp.serving.server import PerSessionServed, PolicyServer, ServerConfig
+from flightapp.sitl.episodes import lockstep_world
 from mission.action import Waypoint
+from mission.spec import MissionSpec
+from sim.scenario import default_scenario
 
 
 # -- app-side faults ----------------------------------------------------------------------------
@@ -103,16 +115,7 @@ class FillingDisk:
 def run_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
     """Fly one case (lockstep, in process) and judge it."""
     if case.mavlink:
-        from flightapp.evaluation.fault_matrix_sitl import run_mavlink_case
-
         return run_mavlink_case(case, out_dir, seed)
-    from flightapp.flight.runner import MissionRunner, RunnerConfig
-    from flightapp.logs.schema import EventKind
-    from flightapp.logs.writer import FlightLog
-    from flightapp.policies.registry import make_policy
-    from flightapp.sitl.episodes import lockstep_world
-    from mission.spec import MissionSpec
-    from sim.scenario import default_scenario
 
     scenario = default_scenario()
     sitl = lockstep_world(scenario, seed)
@@ -142,8 +145,6 @@ def run_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
             server.stop()
 
     if case.app_fault == "server_restart":
-        from flightapp.serving.client import RemotePolicy
-
         server = _ThreadServer()
         # Lockstep runs many sim seconds per wall second: retry every step, not on a wall-clock backoff.
         inner: Any = RemotePolicy(server.url, timeout_s=2.0, backoff_s=(0.0, 0.0))
@@ -181,11 +182,7 @@ class _ThreadServer:
     """`flightapp serve` (baseline) on loopback in a thread, stoppable and restartable on its port."""
 
     def __init__(self) -> None:
-        import socket
-
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            self.port = int(s.getsockname()[1])
+        self.port = free_port()
         self.url = f"ws://127.0.0.1:{self.port}"
         self._thread: Any = None
         self._loop: Any = None
@@ -193,10 +190,6 @@ class _ThreadServer:
         self.start()
 
     def start(self) -> None:
-        import threading
-
-        from flightapp.serving.server import PerSessionServed, PolicyServer, ServerConfig
-
         if self._thread is not None:
             return
         ready = threading.Event()

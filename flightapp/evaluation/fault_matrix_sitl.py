@@ -13,17 +13,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+from flightapp.common.net import free_port
 from flightapp.evaluation.fault_cases import AFTER_S, FAULT_STEP, MAX_STEPS, FaultCase, FaultOutcome, judge
+from flightapp.logs.reader import inspect, read_messages
+from mission.spec import MissionSpec
+from sim.control_port import ControlClient
+from sim.scenario import SCENARIO_DIR
 
 REPO = Path(__file__).resolve().parents[2]
 SPEED = 4.0
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def _port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait(ctl: Any, pred: Any, timeout_s: float) -> dict[str, Any]:
@@ -39,12 +38,8 @@ def _wait(ctl: Any, pred: Any, timeout_s: float) -> dict[str, Any]:
 
 def run_mavlink_case(case: FaultCase, out_dir: Path, seed: int = 0) -> FaultOutcome:
     """Fly one MAVLink case in real time (x4) and judge it like the lockstep ones."""
-    from mission.spec import MissionSpec
-    from sim.control_port import ControlClient
-    from sim.scenario import SCENARIO_DIR
-
     scenario = str(SCENARIO_DIR / "red_truck.json")
-    mav, ctl_port = _port(socket.SOCK_DGRAM), _port(socket.SOCK_STREAM)
+    mav, ctl_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     sim = subprocess.Popen([sys.executable, "-m", "flightapp.cli.main", "sim", "--scenario", scenario, "--speed", str(SPEED),
                             "--port", str(mav), "--bind-port", "0", "--qgc-port", "0", "--control-port", str(ctl_port),
                             "--seed", str(seed)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -104,8 +99,6 @@ def _modes_after(ctl: Any, wall_s: float) -> list[str]:
 def _app_restart(case: FaultCase, ctl: Any, apps: list[subprocess.Popen[str]], args: list[str], log_dir: Path,
                  fault_ns: int) -> FaultOutcome:
     """SIGKILL the app mid-flight, start it again, and check it leaves the vehicle alone."""
-    from flightapp.logs.reader import inspect, read_messages
-
     apps[0].send_signal(signal.SIGKILL)
     apps[0].wait(10)
     t_kill = ctl.call({"cmd": "state"})["time_s"]

@@ -6,8 +6,8 @@ last frame: the policy would keep steering toward where the target *was*). A hov
 legitimately see the same picture twice, so a repeat counts as frozen only if the vehicle moved or
 turned since that picture was first seen; once frozen, it stays so until the picture changes. A
 picture with no detail (one flat shade: the down view over a bare car park) looks the same after any
-move or turn, so its repeats prove nothing: turning over one, a simulated vehicle was handed to the
-operator as "down camera frozen" (docs/experiments.md, session 40).
+move or turn, so its repeats prove nothing: counted, a vehicle turning over one would be handed to
+the operator as "down camera frozen".
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from mission.angles import wrap_pi
 
 BLACK_MEAN = 3.0  # mean 8-bit intensity below which a frame is black
 MOVED_M = 1.5  # motion since the repeated frame was first seen that proves the stream is stuck
@@ -48,7 +50,7 @@ class CameraHealth:
                 assert st.first_pose is not None
                 p0, y0 = st.first_pose
                 moved = float(np.linalg.norm(np.asarray(position_ned, float)[:2] - p0[:2]))
-                turned = abs(math.remainder(yaw_rad - y0, math.tau))
+                turned = abs(wrap_pi(yaw_rad - y0))
                 if st.frozen or ((moved > MOVED_M or turned > TURNED_RAD) and not _flat(img)):
                     st.frozen = True
                     faults.append(f"{name} camera frozen")

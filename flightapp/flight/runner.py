@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pymap3d
 
+from flightapp.common.jpeg import encode_jpeg
 from flightapp.flight.camera_health import CameraHealth
 from flightapp.flight.cameras.protocol import CameraSource
 from flightapp.flight.vehicles.protocol import Telemetry, Vehicle, VehicleError
@@ -25,10 +26,11 @@ from flightapp.policies.overrides import config_dicts
 from flightapp.policies.protocol import Observation, Policy, PolicyResult, PolicyUnavailable
 from mission import envelope
 from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, waypoint_endpoint
+from mission.angles import wrap_pi
 from mission.envelope import EnvelopeContext, EnvelopeVerdict, Setpoint
 from mission.leads import LeadsConfig, LeadTracker
 from mission.search import SearchPlan, parse_compass
-from mission.spec import MissionSpec, RoughTarget, direction_prior, wrap_pi
+from mission.spec import MissionSpec, RoughTarget, direction_prior
 from mission.state_machine import (
     Command,
     Decision,
@@ -294,8 +296,6 @@ class MissionRunner:
             altitude_m=float(-rel[2]),
         )
         if self.log is not None:
-            from flightapp.common.jpeg import encode_jpeg
-
             t_ns = self._t_ns()
             self.log.image("/camera/front", encode_jpeg(frames.front), "camera_front", t_ns)
             self.log.image("/camera/down", encode_jpeg(frames.down), "camera_down", t_ns)

@@ -37,7 +37,7 @@ def _sha256(path: Path) -> str:
 
 def save_checkpoint(model: FreqNavModel, path: str | Path, meta: dict[str, Any] | None = None) -> Path:
     """Write the checkpoint directory ``path`` (created if needed); returns it."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file  # deferred: [policy] extra, needed only to write or read
 
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
@@ -69,7 +69,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu", verify
     ``config_changes`` (for fine-tuning) rebuilds with an amended config; weights of modules that
     the change adds (e.g. ``film``) may be missing and keep their fresh initialisation.
     """
-    from safetensors import SafetensorError
+    from safetensors import SafetensorError  # deferred: [policy] extra, needed only to write or read
     from safetensors.torch import load_file
 
     root = Path(path)

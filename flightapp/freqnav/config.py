@@ -72,7 +72,7 @@ class FreqNavConfig:
     size_view: bool = False
     size_view_px: float = 42.0  # 1.5 grid cells
     # The size view's CNN and FiLM came from `flightapp pretrain-size-view` and stay as they are
-    # (stage 1 trains only its projection): the policy's own losses taught it nothing (session 29).
+    # (stage 1 trains only its projection): the policy's own losses do not teach them the size question.
     size_view_frozen: bool = False
     down_focal_px: float = 112.0  # the down camera's focal length at 224 px (90 deg, sim/camera.py)
 
@@ -112,7 +112,7 @@ class FreqNavConfig:
     state_dim: int = 6  # p_t (Observation.state_vector())
     history_dim: int = 7  # h_t (inputs.history_vector(): prior bearing + previous action)
 
-    # action range (ActionSpec), used to normalise to [-1, 1]
+    # action range (ActionSpec), by which actions are normalised to [-1, 1]
     dx_range: tuple[float, float] = (DEFAULT_ACTION_SPEC.dx_min, DEFAULT_ACTION_SPEC.dx_max)
     dz_range: tuple[float, float] = (DEFAULT_ACTION_SPEC.dz_min, DEFAULT_ACTION_SPEC.dz_max)
     dyaw_range: tuple[float, float] = (-DEFAULT_ACTION_SPEC.dyaw_max, DEFAULT_ACTION_SPEC.dyaw_max)
@@ -129,7 +129,7 @@ class FreqNavConfig:
     grid_mask_weight: float = 0.0
     # Not in the preprint: each grounding query also gets its cell's grid-mask logit (times a learned,
     # zero-initialised vector), so "the named object is in this cell" reaches the query states, the
-    # stop head and the DiT directly instead of through the low-passed routed tokens (session 6 probe,
+    # stop head and the DiT directly instead of through the low-passed routed tokens (an open-loop probe
     # told to find another object in view: the grid head's peak was on it 4x as often, 26 against 6 %)
     grid_mask_to_queries: bool = False
     # Not in the preprint: > 0 adds this weight times router.routing_information_loss to the

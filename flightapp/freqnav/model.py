@@ -77,8 +77,8 @@ def category_loss(logits: Tensor, labels: Tensor, valid: Tensor) -> Tensor:
     """Softmax cross-entropy on the cells that show exactly one category, over the samples with pair
     labels (0 when no cell qualifies).
 
-    A per-class binary loss over every cell (session 23) let the many empty cells outweigh the few
-    object cells and learnt next to nothing; a softmax over the object cells must name the category.
+    A softmax over the object cells must name the category; a per-class binary loss over every cell
+    would let the many empty cells outweigh the few object cells and learn next to nothing.
     """
     single = (labels.sum(-1) == 1) & valid[:, None, None]
     if not bool(single.any()):

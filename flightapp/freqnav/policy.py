@@ -16,10 +16,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 from flightapp.common.workers import THREADS_ENV
+from flightapp.freqnav.checkpoint import load_checkpoint
 from flightapp.freqnav.config import VIEW_PX
 from flightapp.freqnav.inputs import history_vector
 from flightapp.freqnav.model import FreqNavModel
@@ -36,8 +38,6 @@ def _view(img: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint8:
         img = np.clip(img, 0, 255).astype(np.uint8)
     if img.shape[:2] != (VIEW_PX, VIEW_PX):
-        import cv2
-
         img = cv2.resize(img, (VIEW_PX, VIEW_PX), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(img[..., :3])
 
@@ -79,8 +79,6 @@ class FreqNavPolicy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, device: str = "cpu", **kwargs) -> FreqNavPolicy:
-        from flightapp.freqnav.checkpoint import load_checkpoint
-
         return cls(load_checkpoint(path, device=device), **kwargs)
 
     def warm(self, instruction: str) -> None:

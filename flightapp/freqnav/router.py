@@ -75,10 +75,9 @@ def routing_information_loss(logits: Tensor, tau: float = 1.0) -> Tensor:
 
     I = H(mean p) - mean H(p), p = softmax(logits / tau): high when every sample is routed
     confidently and the batch spreads over the banks. Not in the preprint: without it the router
-    collapsed here (one bank for every instruction at argmax, near-uniform soft choices while
-    training, so what stage 2 learnt on and what inference routes to differ). Measured in session
-    10 (docs/experiments.md): with it the bank follows the target, but closed-loop success did
-    not rise.
+    collapses (one bank for every instruction at argmax, near-uniform soft choices while training,
+    so what stage 2 learns on and what inference routes to differ). With it the bank follows the
+    target, but closed-loop success (`flightapp eval`) does not rise.
     """
     logp = F.log_softmax(logits.float() / tau, dim=-1)
     p = logp.exp()

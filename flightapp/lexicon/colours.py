@@ -13,10 +13,9 @@ about the same look (``--colour-synonyms``), so the model has to read the RGB an
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Mapping
-
-import json
 from pathlib import Path
 
 import cv2

@@ -3,8 +3,8 @@
 A pretrained vision-language backbone (the paper's Qwen2.5-VL) knows that a bus is long and a
 bicycle thin before it ever flies; the ``tiny`` backbone's vision encoder is trained here from
 scratch, so a category word it never saw in a demonstration ("boat") is only a MiniLM embedding to
-it, and a ridge fit from that embedding to footprint misses "bicycle" by a factor of two
-(docs/experiments.md, "Session 11"). This table is that outside knowledge, and only that: typical
+it, and a ridge fit from that embedding to footprint misses "bicycle" by a factor of two (see
+sim/world.py BROAD_CATEGORY_SIZES). This table is that outside knowledge, and only that: typical
 real-world dimensions written from general knowledge (a 40 ft ISO container, a family saloon, a
 small motorboat), not this simulator's size table (sim/world.py); where the world's object is of the
 common kind the two agree roughly, elsewhere not (the table's "boat" is 6 m, the world's 7 m). With

@@ -22,9 +22,12 @@ import math
 import time
 from typing import Any, Self
 
+import cv2
 import numpy as np
 
+from flightapp.common.jpeg import decode_jpeg, encode_jpeg
 from flightapp.common.net import is_loopback
+from flightapp.logs.writer import json_safe
 
 __all__ = [
     "COMMANDS",
@@ -74,8 +77,6 @@ def overlay_heatmap(rgb: np.ndarray, heat: np.ndarray | None, alpha: float = 0.5
     """Blend a (coarse) heatmap over an RGB image: hot cells turn red-yellow, cold ones stay as seen."""
     if heat is None or not np.all(np.isfinite(heat)) or heat.size == 0:
         return rgb
-    import cv2
-
     hmax = float(heat.max())
     if not hmax > 0:
         return rgb
@@ -91,24 +92,17 @@ def thumbnail(
     rgb: np.ndarray, heat: np.ndarray | None = None, size: int = THUMB_PX, quality: int = 70
 ) -> str:
     """Small JPEG (base64 text) of an RGB image with the heatmap overlaid."""
-    import cv2
-
-    from flightapp.common.jpeg import encode_jpeg
-
     small = cv2.resize(np.asarray(rgb, dtype=np.uint8), (size, size), interpolation=cv2.INTER_AREA)
     return base64.b64encode(encode_jpeg(overlay_heatmap(small, heat), quality)).decode("ascii")
 
 
 def decode_thumbnail(b64: str) -> np.ndarray | None:
     """Inverse of :func:`thumbnail`: an RGB uint8 array, or None if it does not decode."""
-    import cv2
-
     try:
-        buf = np.frombuffer(base64.b64decode(b64), np.uint8)
+        data = base64.b64decode(b64)
     except (ValueError, TypeError):
         return None
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return decode_jpeg(data)
 
 
 class _ImageCache:
@@ -300,8 +294,6 @@ class MonitorServer:
         lock = asyncio.Lock()
 
         async def send(obj: dict[str, Any]) -> None:
-            from flightapp.logs.writer import json_safe
-
             async with lock:
                 writer.write(json.dumps(json_safe(obj)).encode() + b"\n")
                 await writer.drain()

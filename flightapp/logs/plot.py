@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.logs import review
 
 __all__ = ["PHASE_COLOURS", "plot"]
 
@@ -100,6 +101,7 @@ def _marks(ax, ev: dict[str, list[float]], legend: bool = False) -> None:  # typ
 
 def plot(data_or_path, out: str | Path, summary: dict[str, Any] | None = None) -> Path:  # type: ignore[no-untyped-def]
     """Draw the review figure of a log (path or flightapp.logs.review.FlightData) into ``out`` (PNG)."""
+    # deferred: matplotlib is the [review] extra, and it must be told its backend before pyplot loads
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -107,8 +109,6 @@ def plot(data_or_path, out: str | Path, summary: dict[str, Any] | None = None) -
     from matplotlib.collections import LineCollection
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle, Patch
-
-    from flightapp.logs import review
 
     data = review.load(data_or_path) if isinstance(data_or_path, (str, Path)) else data_or_path
     summary = summary or review.summarise_data(data)

@@ -16,7 +16,6 @@ steps must agree, and the stop decision must agree on at least --min-stop-agreem
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,11 @@ from typing import Any
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.common.jpeg import decode_jpeg
+from flightapp.logs.reader import NotMcapError, read_messages
+from flightapp.policies.protocol import Observation
+from mission.angles import wrap_pi_half_open
+from mission.spec import DirectionPrior, MissionSpec, direction_prior
 
 __all__ = ["LoggedStep", "compare", "load_policy_arg", "load_steps", "run"]
 
@@ -38,18 +42,9 @@ class LoggedStep:
     logged: dict[str, Any] | None  # /policy/output record, or None when the log lacks it
 
 
-def _decode_jpeg(data: bytes) -> np.ndarray | None:
-    import cv2
-
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
 def _prior(rec: dict[str, Any], spec) -> Any:  # type: ignore[no-untyped-def]
     """The direction prior at this step: recomputed from the spec's rough target when there is one
     (that is how the runner made it), else rebuilt from the logged fields."""
-    from mission.spec import DirectionPrior, direction_prior
-
     pos, yaw = rec.get("position_ned") or [0, 0, 0], float(rec.get("yaw_rad") or 0.0)
     if spec is not None and spec.rough_target is not None:
         return direction_prior(float(pos[0]), float(pos[1]), yaw, spec.rough_target)
@@ -61,10 +56,6 @@ def _prior(rec: dict[str, Any], spec) -> Any:  # type: ignore[no-untyped-def]
 
 def load_steps(path: str | Path) -> tuple[list[LoggedStep], dict[str, Any], int]:
     """(steps in order, /mission/config, number of observations skipped for missing images)."""
-    from flightapp.logs.reader import NotMcapError, read_messages
-    from flightapp.policies.protocol import Observation
-    from mission.spec import MissionSpec
-
     path = Path(path)
     if not path.is_file():
         raise UserError(f"log file not found: {path}")
@@ -107,7 +98,7 @@ def load_steps(path: str | Path) -> tuple[list[LoggedStep], dict[str, Any], int]
         if front is None or down is None:
             skipped += 1
             continue
-        f, d = _decode_jpeg(front), _decode_jpeg(down)
+        f, d = decode_jpeg(front), decode_jpeg(down)
         if f is None or d is None:
             skipped += 1
             continue
@@ -138,7 +129,7 @@ def load_policy_arg(arg: str, config: dict[str, Any]):  # type: ignore[no-untype
         if not Path(arg).exists():
             raise UserError(f"checkpoint not found: {arg}")
         try:
-            from flightapp.freqnav.policy import load_policy
+            from flightapp.freqnav.policy import load_policy  # deferred: torch
         except ImportError as e:
             raise UserError(
                 f"cannot load checkpoint {arg}: the FreqNav policy loader is not available ({e})"
@@ -147,21 +138,17 @@ def load_policy_arg(arg: str, config: dict[str, Any]):  # type: ignore[no-untype
             return load_policy(arg)
         except Exception as e:  # noqa: BLE001 - any failure to load is the user's file, said in one line
             raise UserError(f"cannot load checkpoint {arg}: {type(e).__name__}: {e}") from None
-    from flightapp.sitl.policies import make_sim_policy
+    from flightapp.sitl.policies import make_sim_policy  # deferred: simulator code, not for real-flight logs
 
     scenario = None
     if config.get("scenario"):
-        from sim.scenario import ScenarioError, scenario_from_dict
+        from sim.scenario import ScenarioError, scenario_from_dict  # deferred: simulated flights only
 
         try:
             scenario = scenario_from_dict(config["scenario"])
         except ScenarioError:
             scenario = None
     return make_sim_policy(arg, scenario)
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def compare(
@@ -206,7 +193,7 @@ def compare(
             row["d_dx"], row["d_dz"], row["d_dyaw"] = (
                 n["dx"] - o["dx"],
                 n["dz"] - o["dz"],
-                _wrap(n["dyaw"] - o["dyaw"]),
+                wrap_pi_half_open(n["dyaw"] - o["dyaw"]),
             )
             row["stop_new"], row["stop_logged"] = (
                 n["stop_prob"] > STOP_THRESHOLD,

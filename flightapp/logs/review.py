@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.logs.reader import LoggedEvent, NotMcapError, inspect, read_messages
 from flightapp.logs.schema import EventKind, Topics
 
 if TYPE_CHECKING:
@@ -66,7 +67,7 @@ class FlightData:
         if not d:
             return None
         try:
-            from sim.scenario import scenario_from_dict
+            from sim.scenario import scenario_from_dict  # deferred: only for simulated flights' logs
 
             return scenario_from_dict(d)
         except Exception:  # noqa: BLE001 - an older/newer scenario format must not stop a review
@@ -85,8 +86,6 @@ _LEVEL_NAMES = {0: "UNKNOWN", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "
 
 def load(path: str | Path) -> FlightData:
     """Read a log (finalised or truncated). Raises UserError for a missing or non-MCAP file."""
-    from flightapp.logs.reader import LoggedEvent, NotMcapError, inspect, read_messages
-
     path = Path(path)
     if not path.exists():
         raise UserError(f"log file not found: {path}")
@@ -172,7 +171,7 @@ def _target(data: FlightData) -> tuple[float, float, str] | None:
     if scenario is None:
         return None
     try:
-        from sim.scenario import parse_target
+        from sim.scenario import parse_target  # deferred: simulator code, only for simulated flights' logs
 
         world = scenario.world()
         colour, category = parse_target(data.instruction or scenario.instruction)

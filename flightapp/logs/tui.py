@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 from typing import Any, ClassVar, Protocol
 
+import cv2
 import numpy as np
 from rich.style import Style
 from rich.text import Text
@@ -138,7 +139,6 @@ def image_to_text(rgb: np.ndarray | None, cols: int = VIEW_COLS, rows: int = VIE
     """An RGB image as ``rows`` lines of ``cols`` half-block characters (two pixels per character)."""
     if rgb is None:
         return Text("\n".join(" " * cols for _ in range(rows)), style="on grey11")
-    import cv2
 
     px = cv2.resize(np.asarray(rgb, dtype=np.uint8), (cols, 2 * rows), interpolation=cv2.INTER_AREA)
     text = Text()

@@ -61,6 +61,7 @@ def make_policy(name: str, checkpoint: str | Path | None = None,
     applied to the tuning of the parts the policy has."""
     check_components(config_overrides)
     if name == "freqnav-assisted":
+        # deferred (each factory): a policy's code loads only when it is built; FreqNav's needs torch
         from flightapp.policies.assisted.config import AssistedConfig
         from flightapp.policies.assisted.policy import SearchAssistedPolicy
         from flightapp.policies.baseline.config import BaselineConfig
@@ -73,6 +74,7 @@ def make_policy(name: str, checkpoint: str | Path | None = None,
             config=configured(AssistedConfig(), config_overrides, "assisted"),
             landing=configured(LandingCheckConfig(), config_overrides, "landing"))
     if name in SHIPPED_CHECKPOINTS:
+        # deferred: torch
         from flightapp.freqnav.checkpoint import CheckpointError
         from flightapp.freqnav.policy import load_policy
         from mission.leads import LeadsConfig
@@ -84,6 +86,7 @@ def make_policy(name: str, checkpoint: str | Path | None = None,
         except CheckpointError as e:
             raise UserError(str(e)) from None
     if name == "baseline":
+        # deferred: loaded only when built
         from flightapp.policies.baseline.config import BaselineConfig
         from flightapp.policies.baseline.policy import ColourBaselinePolicy
 

@@ -19,6 +19,9 @@ import time
 from dataclasses import asdict
 from typing import Any
 
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect as ws_connect
+
 from flightapp.common.errors import UserError
 from flightapp.common.jpeg import encode_jpeg
 from flightapp.policies.protocol import Observation, PolicyResult, PolicyUnavailable
@@ -70,9 +73,7 @@ class RemotePolicy:
             raise UserError(f"cannot reach the policy server {self.url}: {_why(e)}") from None
 
     def _open(self, timeout_s: float) -> dict[str, Any]:
-        from websockets.sync.client import connect
-
-        ws = connect(self.url, open_timeout=timeout_s, compression=None, proxy=None,
+        ws = ws_connect(self.url, open_timeout=timeout_s, compression=None, proxy=None,
                      max_size=wire.MAX_MESSAGE_BYTES, ping_interval=5, ping_timeout=10, close_timeout=1,
                      legacy=True)  # a plain connection object that outlives this call
         try:
@@ -163,8 +164,6 @@ class RemotePolicy:
             # a late result from before a reconnect or a timeout: not ours any more
 
     def predict(self, obs: Observation) -> PolicyResult:
-        from websockets.exceptions import ConnectionClosed
-
         self._ensure()
         self._seq += 1
         seq = self._seq

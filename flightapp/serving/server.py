@@ -27,10 +27,14 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from websockets.asyncio.server import serve as ws_serve
+from websockets.exceptions import ConnectionClosed
 
 from flightapp.common.errors import UserError
+from flightapp.common.jpeg import decode_jpeg
 from flightapp.common.net import is_loopback
 from flightapp.policies.protocol import Observation, PolicyResult
+from flightapp.policies.registry import SHIPPED_CHECKPOINTS, make_policy
 from flightapp.serving import wire
 from mission.action import DEFAULT_ACTION_SPEC
 from mission.leads import Sighting
@@ -58,6 +62,7 @@ class FreqNavServed:
     """One FreqNav model for every vehicle; a session is that vehicle's Episode (its last action)."""
 
     def __init__(self, checkpoint: Path, device: str = "cpu", name: str = "freqnav") -> None:
+        # deferred (here and below): FreqNav needs torch; a server of the baseline does not
         from flightapp.freqnav.checkpoint import read_meta
         from flightapp.freqnav.policy import load_policy
 
@@ -67,12 +72,12 @@ class FreqNavServed:
         self.needs_prior = True
 
     def new_session(self) -> Any:
-        from flightapp.freqnav.policy import Episode
+        from flightapp.freqnav.policy import Episode  # deferred: torch
 
         return Episode("")
 
     def reset(self, session: Any, instruction: str) -> Any:
-        from flightapp.freqnav.policy import Episode
+        from flightapp.freqnav.policy import Episode  # deferred: torch
 
         self.policy.warm(instruction)
         return Episode(instruction)
@@ -86,8 +91,6 @@ class PerSessionServed:
     vehicle, in turn."""
 
     def __init__(self, name: str) -> None:
-        from flightapp.policies.registry import make_policy
-
         self._make = lambda: make_policy(name)
         self._make()  # fail now, not at the first vehicle, if it cannot be built
         self.name = name
@@ -107,8 +110,7 @@ class PerSessionServed:
 
 def load_served(policy: str, checkpoint: str | None, device: str) -> ServedModel:
     """The model to serve: a FreqNav checkpoint (default the shipped one) or a named policy."""
-    from flightapp.freqnav.checkpoint import CheckpointError
-    from flightapp.policies.registry import SHIPPED_CHECKPOINTS
+    from flightapp.freqnav.checkpoint import CheckpointError  # deferred: torch
 
     if policy in SHIPPED_CHECKPOINTS or checkpoint:
         path = Path(checkpoint) if checkpoint else SHIPPED_CHECKPOINTS[policy]
@@ -164,11 +166,9 @@ class PolicyServer:
     # -- lifecycle ------------------------------------------------------------------------------
     async def start(self) -> int:
         """Bind and start accepting; returns the bound port (useful with port 0)."""
-        from websockets.asyncio.server import serve
-
         self._queue = asyncio.Queue()
         self._batcher = asyncio.create_task(self._batch_loop())
-        self._server = await serve(self._handle, self.config.host, self.config.port,
+        self._server = await ws_serve(self._handle, self.config.host, self.config.port,
                                    max_size=self.config.max_message_bytes, compression=None,
                                    process_request=self._http, ping_interval=5, ping_timeout=10)
         return int(self._server.sockets[0].getsockname()[1])
@@ -196,8 +196,6 @@ class PolicyServer:
 
     # -- one connection -------------------------------------------------------------------------
     async def _handle(self, ws: Any) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         peer = "%s:%s" % tuple(ws.remote_address[:2])
         hello = False
         session = self.model.new_session()
@@ -329,12 +327,10 @@ class PolicyServer:
 
 
 def _decode_jpeg(buf: bytes, what: str) -> np.ndarray:
-    import cv2
-
-    bgr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.ndim != 3:
+    rgb = decode_jpeg(buf)
+    if rgb is None or rgb.ndim != 3:
         raise wire.WireError(f"infer: {what} is not a decodable JPEG")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return rgb
 
 
 def _observation(msg: dict[str, Any]) -> Observation:

@@ -7,6 +7,7 @@ from collections.abc import Callable
 import numpy as np
 
 from flightapp.flight.cameras.protocol import IMAGE_SIZE, Frames
+from sim.camera import CameraRig
 
 
 class SimCameraSource:
@@ -22,8 +23,6 @@ class SimCameraSource:
         true_pose: Callable[[], tuple[np.ndarray, np.ndarray]],
         camera_fault: Callable[[], str | None] | None = None,
     ) -> None:
-        from sim.camera import CameraRig
-
         self.rig = CameraRig(world)
         self._true_pose = true_pose
         self._camera_fault = camera_fault

@@ -18,12 +18,7 @@ import threading
 from pathlib import Path
 
 from flightapp.common.errors import UserError
-
-
-def free_port(kind: int = socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from flightapp.common.net import free_port
 
 
 class EmbeddedSitl:
@@ -38,7 +33,7 @@ class EmbeddedSitl:
         self._proc: subprocess.Popen[str] | None = None
 
     def start(self, timeout_s: float = 30.0) -> None:
-        port = free_port()
+        port = free_port(socket.SOCK_DGRAM)
         cmd = [sys.executable, "-m", "sim.sitl", "--scenario", str(self.scenario_path), "--port", str(port),
                "--bind-port", "0", "--qgc-port", "0", "--control-port", "0", "--speed", f"{self.speed:g}",
                "--seed", str(self.seed)]

@@ -9,6 +9,7 @@ from flightapp.common.errors import UserError
 from flightapp.policies.overrides import ConfigTables
 from flightapp.policies.protocol import Policy
 from flightapp.policies.registry import make_policy, policy_names
+from flightapp.sitl.oracle import OraclePolicy
 from sim.scenario import Scenario
 
 
@@ -24,8 +25,6 @@ def make_sim_policy(name: str, scenario: Scenario | None, checkpoint: str | Path
     if name == "oracle":
         if scenario is None:
             raise UserError("the oracle policy needs a simulated scenario (it reads the ground truth)")
-        from flightapp.sitl.oracle import OraclePolicy
-
         return OraclePolicy(scenario)
     if name not in policy_names():
         raise UserError(f"unknown policy {name!r} (choose from {', '.join(sim_policy_names())})")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from flightapp.common.errors import UserError
+from sim.control_port import ControlClient
 
 
 class SimPoseClient:
@@ -13,8 +14,6 @@ class SimPoseClient:
     `SimCameraSource(world, client.pose, client.camera_fault)` renders the sim's camera faults."""
 
     def __init__(self, port: int) -> None:
-        from sim.control_port import ControlClient
-
         self._camera_fault: str | None = None
         try:
             self._client = ControlClient(port)

@@ -42,8 +42,18 @@ from typing import Any
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.common.jpeg import encode_jpeg
 from flightapp.common.workers import share_cores
+from flightapp.freqnav.config import tiny
+from flightapp.policies.protocol import Observation
 from flightapp.sitl.episodes import MAX_EVAL_EPISODES, SPLIT_SEED_BASE, rough_target_for, scenario_area
+from flightapp.training.referents import pair_cells_grid
+from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
+from mission.search import SearchPlan, parse_compass
+from mission.spec import direction_prior
+from sim.camera import CameraRig, euler_to_quat, random_ground_tint
+from sim.expert import Expert
+from sim.scenario import random_scenario
 
 FORMAT_VERSION = 1
 COLLECT_SEED_BASE = {"seen": 0, "unseen-object": 5_000, "unseen-map": 7_000, "wide": 50_000, "broad": 60_000}
@@ -69,20 +79,11 @@ _LEARNER: dict[str, Any] = {}
 
 def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
     """One kinematic episode -> arrays of its samples (see the module docstring)."""
+    # deferred: torch
     import torch
 
-    from flightapp.common.jpeg import encode_jpeg
-    from flightapp.freqnav.config import tiny
     from flightapp.freqnav.grounding import heatmap_target, target_mask_grid
     from flightapp.freqnav.inputs import ActionNormalizer, history_vector
-    from flightapp.policies.protocol import Observation
-    from flightapp.training.referents import pair_cells_grid
-    from mission.action import DEFAULT_ACTION_SPEC, Waypoint, waypoint_endpoint
-    from mission.search import SearchPlan, parse_compass
-    from mission.spec import direction_prior
-    from sim.camera import CameraRig, euler_to_quat, random_ground_tint
-    from sim.expert import Expert
-    from sim.scenario import random_scenario
 
     spec = DEFAULT_ACTION_SPEC
     rng = np.random.default_rng([COLLECT_SEED_BASE[job.split], job.index])
@@ -191,7 +192,7 @@ def collect_episode(job: CollectJob) -> dict[str, np.ndarray]:
 
 def _learner(checkpoint: str):  # type: ignore[no-untyped-def]
     if checkpoint not in _LEARNER:
-        from flightapp.freqnav.policy import load_policy
+        from flightapp.freqnav.policy import load_policy  # deferred: loads torch
 
         _LEARNER[checkpoint] = load_policy(Path(checkpoint))
     return _LEARNER[checkpoint]
@@ -243,7 +244,7 @@ def collect(out_dir: Path, split: str, episodes: int, workers: int, noise: float
     except OSError as e:
         raise UserError(f"cannot create {out_dir}: {e.strerror}") from None
     if checkpoint is not None:
-        from flightapp.freqnav.checkpoint import CheckpointError
+        from flightapp.freqnav.checkpoint import CheckpointError  # deferred: loads torch
 
         try:  # here, once, rather than in every worker after the pool has started
             _learner(checkpoint)
@@ -300,6 +301,6 @@ def _run(jobs: list[CollectJob], workers: int, bar):  # type: ignore[no-untyped-
 
 
 def _bar(total: int):  # type: ignore[no-untyped-def]
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: tqdm, a [train] extra
 
     return tqdm(total=total, desc="collect", unit="ep", file=sys.stderr)

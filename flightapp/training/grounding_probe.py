@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.training.train import ShardDataset
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,7 @@ def probe(checkpoint: Path, data: list[Path], samples: int, seed: int = 1,
           batch_size: int = 32, max_distance_m: float = float("inf")) -> dict[str, tuple[HeadRates, int]]:
     """{pass: (rates, samples)} for "true", "absent target" (on the same samples) and, where the
     shards label the objects in view, "other in view"."""
-    from flightapp.freqnav.checkpoint import load_checkpoint
-    from flightapp.training.train import ShardDataset
+    from flightapp.freqnav.checkpoint import load_checkpoint  # deferred: loads torch
 
     ds = ShardDataset(data, negatives=1.0, referents=1.0)
     has_pairs = bool(ds.arrays["has_pairs"].any())

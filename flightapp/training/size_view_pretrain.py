@@ -3,14 +3,15 @@
 The size view (``train --size-view``, flightapp/freqnav/backbones.py SizeView) magnifies the down view
 so that the named noun's typical length is always the same number of pixels; then "is this the named
 thing?" is partly a question of "is the object under me that long?". Trained only through the policy's
-losses on the collected shards (some 600 distinct objects under the vehicle), the branch did not learn
-it (docs/experiments.md, "Session 29"). Down views rendered straight from the camera stub above every
+losses on the collected shards (some 600 distinct objects under the vehicle), the branch does not
+learn it from so few objects. Down views rendered straight from the camera stub above every
 object of thousands of training-split worlds do teach it, to a small head that keeps the layout of
 the view's central cells (~90 % held out). This job renders those views, trains the size view's CNN
 and FiLM on that question and writes them to a safetensors file; ``train --size-view-init FILE`` puts
 them into the policy frozen, so only the branch's zero-initialised projection learns. Each view is
-also asked with another colour, and with ``--randomize`` the ground is recoloured: without it, the
-answer did not carry to held-out ground styles (docs/experiments.md, "Session 31").
+also asked with another colour, and with ``--randomize`` the ground is recoloured so that the answer
+carries to held-out ground styles (the held-out accuracy this job prints is on worlds of their own
+styles; compare a run with and without ``--randomize``).
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from flightapp.common.errors import UserError
+from flightapp.lexicon.sizes import SIZES_M, size_word
+from flightapp.policies.protocol import STATE_ALTITUDE_SCALE_M
+from sim.camera import CameraRig, random_ground_tint
+from sim.scenario import SPLITS, make_instruction, random_scenario
 
 if TYPE_CHECKING:
     import torch
@@ -59,10 +64,7 @@ def render_object_views(split: str, seed_base: int, worlds: int, rng: np.random.
                         progress: bool = False, randomize: bool = False) -> ObjectViews:
     """Views above every object of ``worlds`` random scenarios of ``split`` (scenario seeds from
     ``seed_base``); ``randomize``: each world's ground recoloured (sim/camera.py random_ground_tint)."""
-    from tqdm import tqdm
-
-    from sim.camera import CameraRig, random_ground_tint
-    from sim.scenario import random_scenario
+    from tqdm import tqdm  # deferred: tqdm, a [train] extra
 
     images, alts, cats, cols = [], [], [], []
     for i in tqdm(range(worlds), desc="render", unit="world", file=sys.stderr, disable=not progress):
@@ -86,7 +88,7 @@ def render_object_views(split: str, seed_base: int, worlds: int, rng: np.random.
 def match_head(hidden: int) -> nn.Module:
     """Logit of "the object under the vehicle is the named one" from the central cells, layout kept
     (a global average pool of the same features reached only ~61 %: the cue is where the edges are)."""
-    from torch import nn
+    from torch import nn  # deferred: torch
 
     return nn.Sequential(nn.Flatten(), nn.Linear(HEAD_CELLS * HEAD_CELLS * hidden, 128), nn.GELU(),
                          nn.Linear(128, 1))
@@ -95,10 +97,10 @@ def match_head(hidden: int) -> nn.Module:
 def match_logits(model: FreqNavModel, head: nn.Module, images: torch.Tensor, altitude_m: np.ndarray,
                  instructions: list[str]) -> torch.Tensor:
     """(B,) logits for uint8 (B, 224, 224, 3) down views at these altitudes, through the model's size view."""
+    # deferred: torch
     import torch
 
     from flightapp.freqnav.backbones import IMAGENET_MEAN, IMAGENET_STD, _normalise
-    from flightapp.policies.protocol import STATE_ALTITUDE_SCALE_M
 
     backbone = model.backbone
     state = torch.zeros(len(instructions), model.config.state_dim)
@@ -115,9 +117,7 @@ def question_rows(views: ObjectViews, idx: np.ndarray, categories: tuple[str, ..
     """Each view three times: named by its own colour and category (label 1); by another of
     ``categories`` in its colour (label 0), so only the category word tells them apart; and by its
     category in another of ``colours`` (label 0), so only the colour word does."""
-    import torch
-
-    from sim.scenario import make_instruction
+    import torch  # deferred: torch
 
     own = [str(c) for c in views.category[idx]]
     colour = [str(c) for c in views.colour[idx]]
@@ -143,8 +143,6 @@ def _other_category(own: str, categories: tuple[str, ...], rng: np.random.Genera
 def _nearest_in_length(own: str, categories: tuple[str, ...]) -> list[str]:
     """The NEAR_SIZE categories other than ``own`` nearest to it in log typical length (once per category:
     every training row asks)."""
-    from flightapp.lexicon.sizes import SIZES_M, size_word
-
     log_len = {c: math.log(SIZES_M[size_word(c) or "?"][0]) for c in (own, *categories)}
     others = [c for c in categories if c != own]
     return sorted(others, key=lambda c: abs(log_len[c] - log_len[own]))[:NEAR_SIZE]
@@ -163,9 +161,7 @@ class MatchScore:
 
 def score(model: FreqNavModel, head: nn.Module, rows: tuple[Any, ...], batch: int = 200) -> MatchScore:
     """The match head's accuracy on ``question_rows`` output."""
-    import torch
-
-    from flightapp.lexicon.sizes import SIZES_M, size_word
+    import torch  # deferred: torch
 
     images, alts, instructions, labels = rows
     with torch.no_grad():
@@ -186,6 +182,7 @@ def pretrain(model: FreqNavModel, train_views: ObjectViews, test_views: ObjectVi
              seed: int, progress: bool = False) -> tuple[nn.Module, MatchScore]:
     """Train the model's size view (stem and FiLM) and a match head; returns the head and its
     held-out score."""
+    # deferred: torch
     import torch
     import torch.nn.functional as F
 
@@ -203,7 +200,7 @@ def pretrain(model: FreqNavModel, train_views: ObjectViews, test_views: ObjectVi
     rng = np.random.default_rng(seed)
     test_rows = question_rows(test_views, np.arange(len(test_views.category)), categories, colours,
                               np.random.default_rng(seed + 1))
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: tqdm, a [train] extra
 
     model.train()
     bar = tqdm(range(steps), desc="pretrain", unit="step", file=sys.stderr, disable=not progress)
@@ -229,7 +226,7 @@ def pretrain(model: FreqNavModel, train_views: ObjectViews, test_views: ObjectVi
 
 def save_size_view(model: FreqNavModel, path: Path, meta: dict[str, str]) -> None:
     """The size view's trained modules (stem, film) as safetensors, with ``meta`` as its metadata."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file  # deferred: safetensors, a [policy] extra
 
     state = {k: v.detach().contiguous().cpu() for k, v in model.backbone.vision.size_view.state_dict().items()
              if k.startswith(SIZE_VIEW_PREFIXES)}
@@ -240,7 +237,7 @@ def save_size_view(model: FreqNavModel, path: Path, meta: dict[str, str]) -> Non
 def load_size_view(model: FreqNavModel, path: Path, init_sha256: str | None) -> None:
     """Put a pretrained size view into ``model`` (which has one); raises UserError on a bad file, or one
     pretrained against another checkpoint (its FiLM reads that checkpoint's text projection)."""
-    from safetensors import SafetensorError, safe_open
+    from safetensors import SafetensorError, safe_open  # deferred: safetensors, a [policy] extra
 
     view = model.backbone.vision.size_view
     try:
@@ -264,10 +261,10 @@ def run(init: str, out: str, split: str = "seen", worlds: int = 3000, test_world
         threads: int = 0) -> int:
     """Render the views, pretrain the size view of ``init``'s model on them, write it to ``out`` and
     print the held-out scores."""
+    # deferred: torch
     import torch
 
     from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, read_meta
-    from sim.scenario import SPLITS
 
     if threads:
         torch.set_num_threads(threads)

@@ -22,7 +22,21 @@ from typing import Any
 import numpy as np
 
 from flightapp.common.errors import UserError
-from flightapp.training.referents import category_cells
+from flightapp.common.jpeg import decode_jpeg
+from flightapp.freqnav.config import PRESETS
+from flightapp.lexicon.colours import look_alike_names, rename_colour
+from flightapp.training.collect import COLLECT_SEED_BASE
+from flightapp.training.referents import category_cells, pair_mask, visible_pairs
+from flightapp.training.size_view_pretrain import load_size_view
+from mission.metrics import SUCCESS_RADIUS_M
+from sim.scenario import (
+    HELD_OUT_COLOURS,
+    absent_target_instruction,
+    parse_target,
+    random_scenario,
+    retarget_instruction,
+)
+from sim.world import ALL_COLOURS
 
 
 class ShardDataset:
@@ -67,10 +81,6 @@ class ShardDataset:
         self.colour_synonyms = colour_synonyms
         self._look_alikes: dict[str, tuple[str, ...]] = {}
         if colour_synonyms > 0:
-            from flightapp.lexicon.colours import look_alike_names
-            from sim.scenario import HELD_OUT_COLOURS
-            from sim.world import ALL_COLOURS
-
             self._look_alikes = look_alike_names(ALL_COLOURS, {c: ALL_COLOURS[c] for c in HELD_OUT_COLOURS})
         self._front: list[bytes] = []
         self._down: list[bytes] = []
@@ -109,9 +119,6 @@ class ShardDataset:
 
     def _world(self, i: int):  # type: ignore[no-untyped-def]
         """Sample i's world (None when its collection seed does not give back its instruction)."""
-        from flightapp.training.collect import COLLECT_SEED_BASE
-        from sim.scenario import random_scenario
-
         key = (self._split[i], int(self.arrays["episode"][i]))
         if key[1] < 0:
             return None
@@ -126,11 +133,11 @@ class ShardDataset:
         """Decoded samples idx; with `rng`, some become absent-target negatives (``self.negatives`` > 0),
         referent samples (``self.referents`` > 0) and stop referents (``self.stop_referents`` > 0), each
         kind unless its argument is False."""
-        import cv2
-
         def decode(buf: bytes) -> np.ndarray:
-            bgr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
-            return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            rgb = decode_jpeg(buf)
+            if rgb is None:
+                raise ValueError("a dataset frame is not a decodable JPEG")
+            return rgb
 
         out: dict[str, Any] = {
             "front": np.stack([decode(self._front[i]) for i in idx]),
@@ -143,8 +150,6 @@ class ShardDataset:
         out["category_cells"] = category_cells(self.arrays["pair_cells"][idx])
         out["has_pairs"] = self.arrays["has_pairs"][idx].astype(np.float32)
         if rng is not None and negatives and self.negatives > 0:
-            from sim.scenario import absent_target_instruction
-
             negative = np.zeros(len(idx), dtype=bool)
             for j, i in enumerate(idx):
                 if rng.uniform() >= self.negatives or (world := self._world(int(i))) is None:
@@ -170,16 +175,11 @@ class ShardDataset:
         """Name a share of the colours by a lexicon name of the same look (labels stay true): the model
         must then read the colour from the lexicon's RGB (config.colour_lexicon), as it has to for a
         colour word it never flew with."""
-        from flightapp.lexicon.colours import rename_colour
-
         for j, text in enumerate(out["instruction"]):
             if rng.uniform() < self.colour_synonyms and (renamed := rename_colour(text, self._look_alikes, rng)):
                 out["instruction"][j] = renamed
 
     def _add_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
-        from flightapp.training.referents import pair_mask, visible_pairs
-        from sim.scenario import parse_target
-
         negative = out.get("negative", np.zeros(len(idx), dtype=bool))
         referent = np.zeros(len(idx), dtype=bool)
         for j, i in enumerate(idx):
@@ -204,10 +204,6 @@ class ShardDataset:
         out["negative"] = negative | referent
 
     def _add_stop_referents(self, idx: np.ndarray, out: dict[str, Any], rng: np.random.Generator) -> None:
-        from flightapp.training.referents import pair_mask
-        from mission.metrics import SUCCESS_RADIUS_M
-        from sim.scenario import parse_target
-
         negative = out.get("negative", np.zeros(len(idx), dtype=bool))
         renamed = np.zeros(len(idx), dtype=bool)
         for j, i in enumerate(idx):
@@ -240,8 +236,6 @@ def _rename(instructions: list[str], j: int, names: list[tuple[str, str]],
             rng: np.random.Generator) -> tuple[str, str] | None:
     """Rewrite instruction j to name one of `names` (colour, category), picked by rng; that pair, or
     None (no names, or an instruction whose words the rewrite cannot replace)."""
-    from sim.scenario import retarget_instruction
-
     if not names:
         return None
     colour, category = names[int(rng.integers(len(names)))]
@@ -325,11 +319,11 @@ def train(args: TrainArgs) -> Path:
     if args.size_view_init and args.init is None:  # here, not in main: TrainArgs callers too
         raise UserError("--size-view-init's FiLM reads a trained text projection: "
                         "add the --init it was pretrained on")
+    # deferred: torch
     import torch
     import torch.distributed as dist
 
     from flightapp.freqnav.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-    from flightapp.freqnav.config import PRESETS
     from flightapp.freqnav.model import FreqNavModel
 
     rank, world, distributed = _dist()
@@ -385,7 +379,7 @@ def train(args: TrainArgs) -> Path:
         if args.size_view_init:
             changes["size_view_frozen"] = True
         if args.init is not None:
-            from safetensors import safe_open
+            from safetensors import safe_open  # deferred: safetensors, a [policy] extra
 
             init_config = _init_config(args.init)
             narrower = init_config.get("size_lexicon") and not init_config.get("size_altitude")
@@ -397,8 +391,7 @@ def train(args: TrainArgs) -> Path:
             except CheckpointError as e:
                 raise UserError(f"--init: {e}") from None
             if args.size_view_init:
-                from flightapp.freqnav.checkpoint import read_meta
-                from flightapp.training.size_view_pretrain import load_size_view
+                from flightapp.freqnav.checkpoint import read_meta  # deferred: loads torch
 
                 load_size_view(model, args.size_view_init, read_meta(args.init).get("sha256"))
             with safe_open(str(args.init / "model.safetensors"), framework="pt") as f:
@@ -421,8 +414,6 @@ def train(args: TrainArgs) -> Path:
     # failures are landings there on the wrong object: stage 1 (perception) can see those frames more often.
     near_weights = None
     if args.near_weight != 1.0:
-        from mission.metrics import SUCCESS_RADIUS_M
-
         near_weights = np.where(data.arrays["target_distance"] <= SUCCESS_RADIUS_M, args.near_weight, 1.0)
     t0 = time.perf_counter()
     done_here = 0
@@ -513,6 +504,7 @@ def _ema(model, decay: float, resume_from: Path | None):  # type: ignore[no-unty
     """The stage's weight average (torch's AveragedModel), or None without --ema; restored on a resume."""
     if decay <= 0:
         return None
+    # deferred: safetensors, a [policy] extra; torch
     from safetensors.torch import load_file
     from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
@@ -526,7 +518,7 @@ def _ema(model, decay: float, resume_from: Path | None):  # type: ignore[no-unty
 
 def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_checkpoint,  # type: ignore[no-untyped-def]
           ema=None) -> None:
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file  # deferred: safetensors, a [policy] extra
 
     meta = {"trained_by": "flightapp train", "preset": args.preset, "routed": model.config.routed, "seed": args.seed,
             "data": ",".join(map(str, args.data)) if isinstance(args.data, list) else str(args.data),
@@ -553,7 +545,7 @@ def _save(model, opt, state: dict[str, Any], out: Path, args: TrainArgs, save_ch
 
 
 def _load_opt(opt, path: Path) -> None:  # type: ignore[no-untyped-def]
-    from safetensors.torch import load_file
+    from safetensors.torch import load_file  # deferred: safetensors, a [policy] extra
 
     if not path.exists():
         return
@@ -570,7 +562,7 @@ def _load_opt(opt, path: Path) -> None:  # type: ignore[no-untyped-def]
 
 
 def _bar(total: int, initial: int, desc: str, enabled: bool):  # type: ignore[no-untyped-def]
-    from tqdm import tqdm
+    from tqdm import tqdm  # deferred: tqdm, a [train] extra
 
     return tqdm(total=total, initial=initial, desc=desc, unit="step", file=sys.stderr, disable=not enabled)
 

@@ -1,7 +1,7 @@
 """`flightapp train-verifier`: train the landing verifier (flightapp/policies/landing/verifier.py) on rendered down views.
 
-The collected shards hold only a few hundred distinct objects under the vehicle (docs/experiments.md,
-session 29), too few to learn a footprint from; the camera stub renders tens of thousands in minutes.
+The collected shards hold only a few hundred distinct objects under the vehicle, too few to learn a
+footprint from; the camera stub renders tens of thousands in minutes.
 Each world of a training split gives one view above each of its objects (the nadir within
 OBJECT_OFFSET_M of the object's centre) and EMPTY_PER_WORLD views of ground near them with no
 object centre within EMPTY_CLEAR_M (buildings and trees may be there: they are "none" too). Views at
@@ -23,15 +23,20 @@ from pathlib import Path
 import numpy as np
 
 from flightapp.common.errors import UserError
-from sim.world import WorldObject
+from flightapp.lexicon.colours import LEXICON_RGB
+from flightapp.lexicon.sizes import SIZES_M
+from flightapp.policies.landing.config import LandingCheckConfig
+from sim.camera import CameraRig, random_ground_tint
+from sim.scenario import HELD_OUT_CATEGORIES, HELD_OUT_COLOURS, random_scenario
+from sim.world import ALL_COLOURS, COLOURS, WorldObject
 
 # Scenario seeds apart from collection's, evaluation's and pretrain-size-view's (200_000, 300_000).
 TRAIN_SEED_BASE = 400_000
 TEST_SEED_BASE = 500_000
 ALTITUDE_RANGE_M = (6.0, 30.0)
 # FreqNav stops from 8-16 m, where the down view holds a long object only in part and tall ones loom:
-# session 33's verifier named the category of 52 % of held-out object views from 6-10 m against 80-84 %
-# from higher up (docs/experiments.md, session 34), so half of all views are taken that low.
+# the low views are the hard ones (a verifier taught without LOW_SHARE named the category of 52 % of
+# held-out object views from 6-10 m against 80-84 % from higher up), so half of all views are taken that low.
 LOW_ALTITUDE_M = (6.0, 14.0)
 LOW_SHARE = 0.5
 OBJECT_OFFSET_M = 7.0  # FreqNav's right stops lie a median 5.6 m from the target's centre (seen 48..143)
@@ -39,7 +44,7 @@ EMPTY_CLEAR_M = 12.0
 EMPTY_PER_WORLD = 4
 TILT_DEG = 4.0  # roll and pitch of a vehicle that is nearly hovering
 # The attribute head is taught on objects repainted in any RGB as well as the 22 named colours: taught only
-# those, it reads a silver object as white or as grey, the nearest it knows (docs/experiments.md, session 36).
+# those, it reads a silver object as white or as grey, the nearest it knows.
 # No paint comes within HELD_OUT_MARGIN of a held-out colour, as rendered or in the lexicon.
 PAINT_SHARE = 0.5
 HELD_OUT_MARGIN = 60.0
@@ -59,10 +64,6 @@ class _Painted(WorldObject):
 
 
 def _paint(rng: np.random.Generator) -> tuple[int, int, int]:
-    from flightapp.lexicon.colours import LEXICON_RGB
-    from sim.scenario import HELD_OUT_COLOURS
-    from sim.world import COLOURS
-
     avoid = np.array([COLOURS[c] for c in HELD_OUT_COLOURS]
                      + [255 * np.asarray(LEXICON_RGB[c]) for c in HELD_OUT_COLOURS if c in LEXICON_RGB])
     while True:
@@ -97,12 +98,11 @@ def render_views(splits: tuple[str, ...], seed_base: int, worlds: int, rng: np.r
                  randomize: bool, progress: bool = False, paint_share: float = 0.0) -> VerifierViews:
     """Views over ``worlds`` scenarios, taken in turn from each of ``splits``; ``paint_share`` of the objects
     repainted in a random RGB (their colour class OTHER, their raw colour PAINTED)."""
+    # deferred: torch; tqdm, a [train] extra
     import torch
     from tqdm import tqdm
 
     from flightapp.policies.landing.verifier import NONE, OTHER, VerifierConfig, metric_view
-    from sim.camera import CameraRig, random_ground_tint
-    from sim.scenario import random_scenario
 
     cfg = VerifierConfig()
     chunks: list[np.ndarray] = []
@@ -179,7 +179,7 @@ class VerifierScore:
 
 def predict(model, views: VerifierViews, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[no-untyped-def]
     """Category and colour probabilities of every view."""
-    import torch
+    import torch  # deferred: torch
 
     cats, cols = [], []
     with torch.inference_mode():
@@ -193,6 +193,7 @@ def predict(model, views: VerifierViews, batch: int = 256) -> tuple[np.ndarray, 
 
 def score(model, views: VerifierViews, threshold: float) -> VerifierScore:  # type: ignore[no-untyped-def]
     """How the verifier's answers would decide landings on ``views`` (accept: flightapp/policies/landing/verifier.py Verdict)."""
+    # deferred: loads torch
     from flightapp.policies.landing.verifier import NONE, SEEN_CATEGORIES, SEEN_COLOURS
 
     p_cat, p_col = predict(model, views)
@@ -230,6 +231,7 @@ def score(model, views: VerifierViews, threshold: float) -> VerifierScore:  # ty
 def train_verifier(train: VerifierViews, test: VerifierViews, steps: int, batch: int, lr: float, seed: int,
                    progress: bool = False):  # type: ignore[no-untyped-def]
     """A Verifier fitted to ``train``; prints the held-out category accuracy every 500 steps."""
+    # deferred: torch; tqdm, a [train] extra
     import torch
     import torch.nn.functional as F
     from tqdm import tqdm
@@ -272,11 +274,11 @@ def train_verifier(train: VerifierViews, test: VerifierViews, steps: int, batch:
 def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # type: ignore[no-untyped-def]
                        progress: bool = False, lr: float = 1e-3):
     """A copy of ``model`` (frozen) with an attribute head fitted to ``train``'s object views."""
+    # deferred: torch; tqdm, a [train] extra
     import torch
     from tqdm import tqdm
 
     from flightapp.policies.landing.verifier import Verifier
-    from sim.world import ALL_COLOURS
 
     obj = np.flatnonzero(train.colour >= 0)
     if len(obj) == 0:
@@ -324,11 +326,7 @@ def fit_attribute_head(model, train: VerifierViews, steps: int, seed: int,  # ty
 
 def attribute_report(model, test: VerifierViews) -> list[str]:  # type: ignore[no-untyped-def]
     """What the attribute head reads on each held-out colour and kind, next to the lexicons' figures."""
-    import torch
-
-    from flightapp.lexicon.colours import LEXICON_RGB
-    from flightapp.lexicon.sizes import SIZES_M
-    from sim.scenario import HELD_OUT_CATEGORIES, HELD_OUT_COLOURS
+    import torch  # deferred: torch
 
     attrs = []
     with torch.inference_mode():
@@ -361,9 +359,9 @@ def run(out: str, worlds: int = 3000, test_worlds: int = 300, splits: tuple[str,
         lr: float = 1e-3, seed: int = 0, threads: int = 0) -> int:
     """Render the views, train the verifier (or, given ``attributes_for``, only the attribute head of
     that verifier), write it to ``out`` and print the held-out scores."""
+    # deferred: torch
     import torch
 
-    from flightapp.policies.landing.config import LandingCheckConfig
     from flightapp.policies.landing.verifier import save_verifier
 
     if threads:
@@ -394,6 +392,7 @@ def run(out: str, worlds: int = 3000, test_worlds: int = 300, splits: tuple[str,
 def _fit_attributes(attributes_for: str, out: str, splits: tuple[str, ...], worlds: int, test_worlds: int,
                     randomize: bool, steps: int, lr: float, seed: int, rng: np.random.Generator,
                     t0: float) -> int:
+    # deferred: loads torch
     from flightapp.policies.landing.verifier import VerifierError, load_verifier, save_verifier
 
     try:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import cv2
+
 from flightapp.common.errors import UserError
 from flightapp.flight.cameras.protocol import IMAGE_SIZE, Frames
 
@@ -10,8 +12,6 @@ class VideoCaptureSource:
     """Front and down cameras from OpenCV VideoCapture sources (RTSP URL, V4L2 device index or path)."""
 
     def __init__(self, front: str, down: str) -> None:
-        import cv2
-
         self._caps = []
         for name, src in (("front", front), ("down", down)):
             target: int | str = int(src) if src.isdigit() else src
@@ -23,8 +23,6 @@ class VideoCaptureSource:
             self._caps.append(cap)
 
     def capture(self) -> Frames:
-        import cv2
-
         views = []
         for cap in self._caps:
             ok, bgr = cap.read()

@@ -14,6 +14,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pymap3d
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.logging import LogLevel, log_subscribe
 
 from flightapp.flight.vehicles.protocol import GeoPoint, Telemetry, VehicleError, WallClock, severity_level
 
@@ -29,8 +35,6 @@ log = logging.getLogger("mavsdk")
 
 def _route_mavsdk_logs() -> None:
     """MAVSDK prints debug lines to the console; send them to Python logging (warnings shown)."""
-    from mavsdk.logging import LogLevel, log_subscribe
-
     levels = {LogLevel.DEBUG: logging.DEBUG, LogLevel.INFO: logging.INFO, LogLevel.WARN: logging.WARNING,
               LogLevel.ERROR: logging.ERROR}
 
@@ -73,12 +77,6 @@ class MavsdkVehicle:
         self._offboard_active = False
 
     async def connect(self, timeout_s: float = 20.0) -> None:
-        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
-        from mavsdk.asyncio.plugins.action import ActionAsync
-        from mavsdk.asyncio.plugins.offboard import OffboardAsync
-        from mavsdk.asyncio.plugins.param import ParamAsync
-        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
-
         _route_mavsdk_logs()
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         self._mavsdk = Mavsdk(config)
@@ -205,15 +203,11 @@ class MavsdkVehicle:
         await self._call("takeoff", self.action.takeoff())
 
     async def start_offboard(self) -> None:
-        from mavsdk.asyncio.plugins.offboard import VelocityBodyYawspeed
-
         await self._call("offboard setpoint", self.offboard.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0)))
         await self._call("start offboard", self.offboard.start())
         self._offboard_active = True
 
     async def set_velocity_body(self, forward: float, right: float, down: float, yaw_rate_deg_s: float) -> None:
-        from mavsdk.asyncio.plugins.offboard import VelocityBodyYawspeed
-
         if not self._offboard_active:
             return
         await self._call(

@@ -2,9 +2,9 @@
 
 FreqNav was trained to find its target inside the area the direction prior points at, and it sees a
 target only at short range. Given no area (an operator who types only "land on the red truck"), it
-flies mission/search.py's pattern and finds the target in about 6 of 10 flights
-(docs/experiments.md, "Session 19"). The colour baseline (flightapp/policies/baseline/policy.py) searches
-better: its front-view colour detection reaches ~200 m, and its nadir size check verifies each
+flies mission/search.py's pattern and finds the target in about 6 of 10 flights (`flightapp eval
+--policy freqnav --prior scenario`). The colour baseline (flightapp/policies/baseline/policy.py)
+searches better: its front-view colour detection reaches ~200 m, and its nadir size check verifies each
 candidate it flies over. So the baseline runs on every observation, and who flies is decided per
 answer:
 

@@ -67,7 +67,8 @@ from flightapp.lexicon.sizes import SIZES_M
 from flightapp.lexicon.target import target_words
 from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.protocol import Observation, PolicyResult
-from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint
+from mission.action import DEFAULT_ACTION_SPEC, ActionSpec, Waypoint, chord_to_dx
+from mission.angles import wrap_pi_half_open
 from mission.search import expanding_square, parse_compass
 
 _DEFAULTS = BaselineConfig()
@@ -80,12 +81,6 @@ def accepted_goal(info: dict[str, Any]) -> tuple[float, float] | None:
         return None
     return float(goal[0]), float(goal[1])
 
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-def _sinc(x: float) -> float:
-    return 1.0 if abs(x) < 1e-9 else math.sin(x) / x
 
 # -- colour segmentation ----------------------------------------------------------------------------
 
@@ -380,14 +375,6 @@ class ColourBaselinePolicy:
         wp = self._smooth(wp)
         return PolicyResult(wp, stop, grounded, confidence, heatmap=heat, info=info)
 
-    def predict_detections(self, obs: Observation) -> list[Detection]:
-        """Detections of the named target in both views (no state change); for tests and tools."""
-        s = self._s
-        if s.colour is None:
-            return []
-        return (detect_down(obs.down, s.colour, s.category, obs.altitude_m, config=self.config)
-                + detect_front(obs.front, s.colour, s.category, obs.altitude_m, config=self.config))
-
     # -- candidates ---------------------------------------------------------------------------------
     def _update_candidates(self, obs: Observation, dets: list[Detection]) -> set[int]:
         s, cfg = self._s, self.config
@@ -415,7 +402,7 @@ class ColourBaselinePolicy:
                     if c.merged:
                         continue
                     rc = max(math.hypot(c.north - pn, c.east - pe), 1.0)
-                    db = abs(_wrap(math.atan2(c.east - pe, c.north - pn) - b))
+                    db = abs(wrap_pi_half_open(math.atan2(c.east - pe, c.north - pn) - b))
                     gb = max(gate_b, math.atan2(cfg.front_gate_lateral_m, rc))
                     lr = abs(math.log(r / rc))
                     if db < gb and lr < range_gate:
@@ -522,7 +509,7 @@ class ColourBaselinePolicy:
         if pr is not None and pr.distance_m is None:
             bearing = obs.yaw_rad + pr.eta_rad
         if bearing is not None:
-            off = abs(_wrap(math.atan2(east, north) - bearing))  # as seen from the start
+            off = abs(wrap_pi_half_open(math.atan2(east, north) - bearing))  # as seen from the start
             return cfg.hint_penalty_per_deg * max(0.0, math.degrees(off) - cfg.hint_sector_half_deg)
         return 0.0
 
@@ -556,7 +543,7 @@ class ColourBaselinePolicy:
             chord = max(0.0, min(speed * frac, v_brake, dist * math.cos(residual)))
             if alt < alt_des - cfg.climb_first_below_m:
                 chord = min(chord, cfg.climb_first_step_m)  # climb first
-        dx, dz, dyaw = spec.clip(chord / _sinc(dyaw / 2), dz, dyaw)
+        dx, dz, dyaw = spec.clip(chord_to_dx(chord, dyaw), dz, dyaw)
         return Waypoint(dx, dz, dyaw)
 
     def _smooth(self, wp: Waypoint) -> Waypoint:
@@ -589,7 +576,7 @@ class ColourBaselinePolicy:
             s.plan_kind = "prior-square"
         if obs.prior is not None and obs.prior.distance_m is None and s.plan_kind == "square":
             # Bearing-only prior from the mission spec: same as a compass word.
-            s.compass = _wrap(obs.yaw_rad + obs.prior.eta_rad)
+            s.compass = wrap_pi_half_open(obs.yaw_rad + obs.prior.eta_rad)
             s.plan, s.plan_kind = self._make_plan(obs)
         while s.plan and math.hypot(s.plan[0][0] - pn, s.plan[0][1] - pe) < cfg.waypoint_reached_m:
             s.plan.pop(0)

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from flightapp.common.paths import CHECKPOINT_DIR
+from flightapp.lexicon.target import target_words
 from flightapp.policies.baseline.config import BaselineConfig
 from flightapp.policies.baseline.policy import ColourBaselinePolicy, accepted_goal
 from flightapp.policies.landing.config import LandingCheckConfig
@@ -120,6 +121,7 @@ class LearnedLandingCheck:
     redirects = True
 
     def __init__(self, path: str | None = None, config: LandingCheckConfig | None = None) -> None:
+        # deferred (here and below): the verifier needs torch ([policy]); the colour check does not
         from flightapp.policies.landing.verifier import load_verifier
 
         self.config = LandingCheckConfig() if config is None else config
@@ -134,8 +136,7 @@ class LearnedLandingCheck:
         return {"landing": self.config}
 
     def reset(self, instruction: str) -> str | None:
-        from flightapp.lexicon.target import target_words
-        from flightapp.policies.landing.verifier import judges_words
+        from flightapp.policies.landing.verifier import judges_words  # deferred: torch
 
         colour, category = target_words(instruction)
         self._words = (colour or "", category or "")
@@ -148,7 +149,7 @@ class LearnedLandingCheck:
                 "so the policy's stops land unchecked")
 
     def observe(self, obs: Observation) -> None:
-        from flightapp.policies.landing.verifier import read_views
+        from flightapp.policies.landing.verifier import read_views  # deferred: torch
 
         cfg = self.config
         lo, hi = cfg.min_altitude_m, cfg.max_altitude_m
@@ -160,7 +161,7 @@ class LearnedLandingCheck:
 
     def _mean_verdict(self, indices: Sequence[int]) -> Verdict:
         """The verdict of these views' reads averaged (flightapp/policies/landing/verifier.py mean_reading)."""
-        from flightapp.policies.landing.verifier import judge, mean_reading
+        from flightapp.policies.landing.verifier import judge, mean_reading  # deferred: torch
 
         return judge(self._model.config, mean_reading([self._records[j][2] for j in indices]), *self._words)
 
@@ -192,7 +193,7 @@ class LearnedLandingCheck:
         """Of the views that match on their own, the ground point of the one whose neighbours (within
         spot_radius_m, spot_min_views at least) match most surely: their least probable judged word is
         highest there."""
-        from flightapp.policies.landing.verifier import judge
+        from flightapp.policies.landing.verifier import judge  # deferred: torch
 
         if not self._judged or not self._records:
             return None

@@ -3,7 +3,7 @@
 FreqNav's remaining failures are stops over the wrong object (a same-colour object of another
 category, or another colour's object of the named category) or over empty ground. Its own features
 are conditioned on the instruction from the first layer on (FiLM), so they echo the named word
-rather than check it (docs/experiments.md, sessions 27-31). This network reads no text at all: the
+rather than check it. This network reads no text at all: the
 down view is resampled so one pixel is always GROUND_M_PER_PX of ground around the nadir, whatever
 the altitude, and a small CNN that keeps the layout names the category (or "other" object, or
 "none") and the colour of what lies under the vehicle. The named words are compared with its answer
@@ -28,16 +28,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from flightapp.common.camera_model import DOWN_CAMERA
+from flightapp.lexicon.colours import LEXICON_RGB
+from flightapp.lexicon.sizes import SIZES_M
 
 GROUND_M_PER_PX = 0.25  # metric view resolution: a car is ~18 px long, a bus ~48
 VIEW_PX = 128  # 32 m of ground about the nadir: FreqNav stops a median 5-6 m from an object's centre
 ATTRIBUTES = ("red", "green", "blue", "log length", "log width", "log height")  # rgb in 0..1, sizes in m
 # The attribute head's spread on held-out objects: ~20 RGB units on an orange object, 0.2-0.3 in log length
 # (flightapp/training/verifier_train.py attribute_report). 0.2 in log size, not 0.3: a boat's views then pass
-# 78 % (54) and a van's 45 % (18); 0.15-0.25 differ little (docs/experiments.md, session 36).
+# 78 % (54) and a van's 45 % (18); 0.15-0.25 differ little (same report).
 COLOUR_SIGMA_RGB = 30.0
 SIZE_SIGMA_LOG = 0.2
 NONE = "none"
@@ -76,8 +79,6 @@ class VerifierConfig:
 def metric_view(images: torch.Tensor, altitude_m: torch.Tensor) -> torch.Tensor:
     """(B, 3, VIEW_PX, VIEW_PX) views, GROUND_M_PER_PX per pixel of ground about the nadir, from (B, 3, 224,
     224) float down views taken level at these altitudes (black beyond the camera's view)."""
-    import torch.nn.functional as F
-
     cam = DOWN_CAMERA
     # align_corners: -1 and +1 are the centres of the first and last pixels, so a ground offset of
     # x metres is (f x / alt) px from the principal point, ((f x / alt) / c) in grid units.
@@ -150,9 +151,9 @@ class AttributeHead(nn.Module):
     """The ATTRIBUTES of what lies under the vehicle, fitted on a frozen Verifier's stem and features. The
     colour is the view's own pixels where a learnt attention puts the object, corrected: from the pooled
     features alone, taught to name colours rather than to measure them, a silver object reads as white or
-    as grey (docs/experiments.md, session 36). The attention is per pixel (0.25 m): no 2 m cell of a bicycle
-    is the bicycle alone, and a correction unmixing such cells read held-out orange with an rms error of 19
-    RGB units, against 9 per pixel (session 39)."""
+    as grey. The attention is per pixel (0.25 m): no 2 m cell of a bicycle is the bicycle alone, and a
+    correction unmixing such cells would read held-out orange with an rms error of 19 RGB units, against 9 per
+    pixel (`flightapp train-verifier --attributes-for DIR` prints the held-out errors)."""
 
     PIXEL_CHANNELS = 8
 
@@ -168,8 +169,6 @@ class AttributeHead(nn.Module):
 
     def forward(self, stem: torch.Tensor, features: torch.Tensor, views: torch.Tensor) -> torch.Tensor:
         """(B, C, 8, 8) stem map, (B, n_features) features, (B, 3, VIEW_PX, VIEW_PX) views -> (B, 6)."""
-        import torch.nn.functional as F
-
         rgb = (views / 255.0).contiguous(memory_format=torch.channels_last)  # 2-3x faster convolutions on CPU
         logits = F.interpolate(self.attend_features(stem), size=rgb.shape[-2:], mode="bilinear",
                                align_corners=False)
@@ -207,17 +206,16 @@ class Reading:
 def mean_reading(readings: list[Reading]) -> Reading:
     """The average of several views' reads of one place (the head ran for all of them or for none). Averaged
     before judging, a colour or size read off by a few views' noise still lands near the true one: judged
-    view by view and then averaged, a silver boat read 0.28 on average, below the bar, for 100 answers
-    (docs/experiments.md, session 37).
+    view by view and then averaged, a silver boat reads 0.28 on average, below the bar, for 100 answers.
 
     Where the head ran (a word the classifier never learnt) the place is read from the views that show an
     object (the classifier's NONE below SHOWS_OBJECT) where any does: the head was taught on object views
     only, and what it reads of bare ground (a snowfield's colour, the size of nothing) would pass for the
-    object's (session 39); and the views within a stop's radius that miss a small object (a bicycle is
-    under the vehicle only within a metre or so) say nothing of it, so one view that shows a matching
-    object speaks for the place (session 40). For learnt words every view is averaged, so most must show
-    the named object: read from the object views alone, 5 seen and unseen-map flights of 288 would have
-    landed on another object (offline, sessions 39-40)."""
+    object's; and the views within a stop's radius that miss a small object (a bicycle is under the
+    vehicle only within a metre or so) say nothing of it, so one view that shows a matching object speaks
+    for the place. For learnt words every view is averaged, so most must show the named object: read from
+    the object views alone, 5 seen and unseen-map flights of 288 would land on another object (read
+    offline from those flights' views)."""
     if readings[0].attributes is not None:
         # NONE is the last category (VerifierConfig.category_words)
         readings = [r for r in readings if r.category[-1] < SHOWS_OBJECT] or readings
@@ -235,10 +233,8 @@ def knows_words(config: VerifierConfig, colour: str, category: str) -> bool:
 def judges_words(config: VerifierConfig, colour: str, category: str) -> bool:
     """Whether every named word is learnt or, with an attribute head, in the colour or size lexicon.
     Objects in a colour or of a kind the classifier never saw it mostly calls OTHER: a check on the known
-    word alone lost 5 unseen-object landings of 144 and won 1 (docs/experiments.md, session 33)."""
-    from flightapp.lexicon.colours import LEXICON_RGB
-    from flightapp.lexicon.sizes import SIZES_M
-
+    word alone loses 5 unseen-object landings of 144 and wins 1 (`flightapp eval --split unseen-object
+    --episodes 144 --landing-check learned`)."""
     def judged(word: str, learnt: tuple[str, ...], lexicon: Collection[str]) -> bool:
         return not word or word in learnt or (config.has_attributes and word in lexicon)
 
@@ -272,8 +268,6 @@ def size_probability(log_size: np.ndarray, named_size_m: tuple[float, float, flo
 @lru_cache(maxsize=8)
 def _taught_looks(config: VerifierConfig) -> tuple[np.ndarray, np.ndarray]:
     """The taught colours' RGB and the taught kinds' lexicon sizes: what an unlearnt word competes with."""
-    from flightapp.lexicon.sizes import SIZES_M
-
     rgb = np.array([rgb for _, *rgb in config.taught_colours], np.float64).reshape(-1, 3)
     sizes = np.array([SIZES_M[w] for w in config.category_words if w in SIZES_M]).reshape(-1, 3)
     return rgb, sizes
@@ -281,9 +275,6 @@ def _taught_looks(config: VerifierConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def judge(config: VerifierConfig, reading: Reading, colour: str, category: str) -> Verdict:
     """The verdict of one reading (a view's, or several views' ``mean_reading``) on the named words."""
-    from flightapp.lexicon.colours import LEXICON_RGB
-    from flightapp.lexicon.sizes import SIZES_M
-
     p_cat, a = reading.category, reading.attributes
     learnt_colour = colour in config.colour_words
     cat: float | None = None
@@ -332,7 +323,7 @@ class VerifierError(ValueError):
 
 def save_verifier(model: Verifier, out: Path, meta: dict[str, str]) -> None:
     """``out``/weights.safetensors and ``out``/config.json."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save_file  # deferred: [policy] extra, needed only to write or read
 
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()},
@@ -342,7 +333,7 @@ def save_verifier(model: Verifier, out: Path, meta: dict[str, str]) -> None:
 
 def load_verifier(path: str | Path) -> Verifier:
     """A verifier from a checkpoint directory (VerifierError with a one-line message if it cannot)."""
-    from safetensors import SafetensorError
+    from safetensors import SafetensorError  # deferred: [policy] extra, needed only to write or read
     from safetensors.torch import load_file
 
     path = Path(path)
