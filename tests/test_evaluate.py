@@ -54,11 +54,11 @@ def test_eval_start_index_flies_the_later_episodes(tmp_path: Path) -> None:
 
 
 def test_eval_stop_threshold_is_the_missions(tmp_path: Path) -> None:
-    # The baseline answers stop_prob 0.95 over a confirmed target: it lands on seen episode 1 at the
+    # The baseline answers stop_prob 0.95 over a confirmed target: it lands on seen episode 15 at the
     # default threshold, and never under a mission threshold above 0.95.
     def fly(*extra: str) -> dict:
         out = tmp_path / "eval.json"
-        proc = flightapp("eval", "--split", "seen", "--episodes", "1", "--start-index", "1", "--policy", "baseline",
+        proc = flightapp("eval", "--split", "seen", "--episodes", "1", "--start-index", "15", "--policy", "baseline",
                          "--workers", "1", "--max-steps", "120", "--json", str(out), *extra, timeout=600)
         assert proc.returncode == 0, proc.stderr[-2000:]
         return {"stdout": proc.stdout, **json.loads(out.read_text())}

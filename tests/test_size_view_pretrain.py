@@ -48,10 +48,10 @@ def test_views_look_down_at_every_object_of_training_worlds_only(views: ObjectVi
 
 def test_randomize_recolours_the_ground_not_the_objects(views: ObjectViews,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import sim.camera
+    from flightapp.training import size_view_pretrain
 
     # a fixed dark tint (and no draws from the generator, so the poses are the fixture's)
-    monkeypatch.setattr(sim.camera, "random_ground_tint", lambda rng: (0.6, 0.6, 0.6))
+    monkeypatch.setattr(size_view_pretrain, "random_ground_tint", lambda rng: (0.6, 0.6, 0.6))
     tinted = render_object_views("seen", 200_000, 4, np.random.default_rng(0), randomize=True)
     assert np.array_equal(tinted.altitude_m, views.altitude_m)
     ratio = tinted.images[:, :24, :24].mean() / views.images[:, :24, :24].mean()  # corners: ground

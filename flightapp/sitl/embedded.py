@@ -34,9 +34,9 @@ class EmbeddedSitl:
 
     def start(self, timeout_s: float = 30.0) -> None:
         port = free_port(socket.SOCK_DGRAM)
-        cmd = [sys.executable, "-m", "sim.sitl", "--scenario", str(self.scenario_path), "--port", str(port),
-               "--bind-port", "0", "--qgc-port", "0", "--control-port", "0", "--speed", f"{self.speed:g}",
-               "--seed", str(self.seed)]
+        cmd = [sys.executable, "-m", "flightapp.cli", "sim", "--scenario", str(self.scenario_path),
+               "--port", str(port), "--bind-port", "0", "--qgc-port", "0", "--control-port", "0",
+               "--speed", f"{self.speed:g}", "--seed", str(self.seed)]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                       env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=_die_with_parent)
         line = _readline_with_timeout(self._proc, timeout_s)
