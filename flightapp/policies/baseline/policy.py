@@ -152,11 +152,13 @@ def _size_rivals(kind: str, margin: float) -> dict[str, tuple[float, float, floa
 
 
 def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
-                tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS) -> list[Detection]:
+                tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS,
+                mask: np.ndarray | None = None) -> list[Detection]:
     """Named-colour blobs in the nadir view, measured in metres and classified by footprint size."""
     cfg = config
     cam = DOWN_CAMERA
-    mask = colour_masks(img, colour, sides=False, config=cfg)
+    if mask is None:
+        mask = colour_masks(img, colour, sides=False, config=cfg)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     out = []
     h_named = SIZES_M[category][2] if category else 2.0
@@ -203,11 +205,13 @@ def detect_down(img: np.ndarray, colour: str, category: str | None, altitude_m: 
     return out
 
 def detect_front(img: np.ndarray, colour: str, category: str | None, altitude_m: float,
-                 tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS) -> list[Detection]:
+                 tilt: np.ndarray | None = None, config: BaselineConfig = _DEFAULTS,
+                 mask: np.ndarray | None = None) -> list[Detection]:
     """Named-colour blobs in the forward view, placed on the ground by ray-ground intersection."""
     cfg = config
     cam = FRONT_CAMERA
-    mask = colour_masks(img, colour, sides=True, config=cfg)
+    if mask is None:
+        mask = colour_masks(img, colour, sides=True, config=cfg)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     R = cam.R_body_cam if tilt is None else tilt @ cam.R_body_cam
     L, W, H = SIZES_M[category] if category else (5.0, 2.5, 2.0)
@@ -326,10 +330,11 @@ class ColourBaselinePolicy:
         masks = None
         if s.colour is not None:
             tilt = estimated_tilt(obs, cfg)
-            down = detect_down(obs.down, s.colour, s.category, alt, tilt, cfg)
-            front = detect_front(obs.front, s.colour, s.category, alt, tilt, cfg)
-            dets = down + front
+            # segmented once per view: the detections and the step's info share the masks
             masks = (colour_masks(obs.front, s.colour, True, cfg), colour_masks(obs.down, s.colour, False, cfg))
+            down = detect_down(obs.down, s.colour, s.category, alt, tilt, cfg, mask=masks[1])
+            front = detect_front(obs.front, s.colour, s.category, alt, tilt, cfg, mask=masks[0])
+            dets = down + front
         seen = self._update_candidates(obs, dets)
         info: dict[str, Any] = {"colour": s.colour, "category": s.category,
                                 "detections": [d.as_info() for d in sorted(dets, key=lambda d: -d.area_px)[:6]]}
